@@ -1,0 +1,364 @@
+//! The case folder contract: `case.toml`, `plan.json` and `registration.json` as typed
+//! values, with the checks that must pass before any bulk data is touched. The layout is
+//! documented in `docs/case-format.md`; the JSON Schemas in `schemas/` say the same.
+
+use std::collections::BTreeMap;
+use std::path::{Component, Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, IoContext, Result};
+use crate::geom::RigidJson;
+
+/// Version of the case contract this build reads and the generator writes.
+pub const CASE_FORMAT_VERSION: u32 = 1;
+
+/// `case.toml`: identity, file map, tool roles and clock hints of one case.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CaseManifest {
+    /// Contract version; must equal [`CASE_FORMAT_VERSION`].
+    pub format_version: u32,
+    /// Pseudonymous case identifier (never a patient identifier): `[A-Za-z0-9_-]{1,64}`.
+    pub case_id: String,
+    /// Operated knee.
+    pub knee_side: KneeSide,
+    /// Where each input lives, relative to the case folder.
+    pub files: FileMap,
+    /// NDI tool names (as in the `Port …` cells) for each role.
+    pub tools: ToolRoles,
+    /// Which clock is the reference, and the devices' nominal rates.
+    pub clock: ClockHints,
+    /// Robot description and log format.
+    pub robot: RobotInfo,
+    /// Topics of the ROS 2 recording.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mcap: Option<McapTopics>,
+}
+
+/// Left or right knee.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum KneeSide {
+    /// Left knee.
+    Left,
+    /// Right knee.
+    Right,
+}
+
+/// Paths of the case's inputs, relative to the case folder.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FileMap {
+    /// Folder holding the CT DICOM series (searched recursively).
+    pub ct_dicom: Option<String>,
+    /// The CT as NIfTI (`.nii` or `.nii.gz`).
+    pub ct_nifti: Option<String>,
+    /// The MR as NIfTI.
+    pub mr_nifti: Option<String>,
+    /// Surgical plan.
+    pub plan: String,
+    /// Patient registration and tool calibration.
+    pub registration: String,
+    /// NDI Track CSV export.
+    pub tracking: String,
+    /// UR RTDE recorder CSV.
+    pub robot_csv: Option<String>,
+    /// ROS 2 MCAP recording of the robot.
+    pub robot_mcap: Option<String>,
+    /// RGB-D folder (`frames.csv`, `intrinsics.json`, images).
+    pub rgbd: Option<String>,
+    /// Console event log (JSON lines).
+    pub console: String,
+}
+
+/// NDI tool name for each role.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ToolRoles {
+    /// Marker array on the saw end-effector.
+    pub end_effector: String,
+    /// Marker array pinned to the femur.
+    pub femur: String,
+    /// Marker array pinned to the tibia.
+    pub tibia: String,
+}
+
+/// Clock hints: which stream is the reference and what rates devices claim.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClockHints {
+    /// The reference clock: `console` (the host) unless configured otherwise.
+    pub reference: String,
+    /// NDI frame-counter rate (60 Hz for Polaris).
+    pub tracker_frame_rate_hz: f64,
+    /// Robot controller cycle rate (125 Hz CB3, 500 Hz e-Series).
+    pub robot_rate_hz: f64,
+    /// Nominal RGB-D capture period.
+    pub camera_period_ms: f64,
+}
+
+/// The robot and its log format.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RobotInfo {
+    /// Robot model, e.g. `UR5e`.
+    pub model: String,
+    /// Layout of `files.robot_csv`: `ur_rtde` (or a vendor column map, later).
+    pub csv_format: String,
+    /// Number of joints.
+    pub joints: usize,
+}
+
+/// ROS 2 topics chosen for the robot stream.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct McapTopics {
+    /// `sensor_msgs/msg/JointState` topic.
+    pub joint_states: String,
+    /// `geometry_msgs/msg/PoseStamped` topic of the TCP.
+    pub tcp_pose: String,
+}
+
+impl CaseManifest {
+    /// Parses `case.toml` text; `path` is used in messages only.
+    pub fn from_toml(text: &str, path: &Path) -> Result<Self> {
+        let m: CaseManifest = toml::from_str(text).map_err(|e| {
+            let line = e
+                .span()
+                .map(|s| text[..s.start.min(text.len())].matches('\n').count() as u64 + 1);
+            match line {
+                Some(line) => Error::at_line(path, line, e.message().to_string()),
+                None => Error::invalid(path, e.to_string()),
+            }
+        })?;
+        m.validate(path)?;
+        Ok(m)
+    }
+
+    /// Reads and validates `case.toml` from a case folder.
+    pub fn read(case_dir: &Path) -> Result<Self> {
+        let path = case_dir.join("case.toml");
+        let text = std::fs::read_to_string(&path).at(&path)?;
+        Self::from_toml(&text, &path)
+    }
+
+    /// Serialises as `case.toml` text.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("case manifest serialises")
+    }
+
+    /// Checks the contract beyond what parsing does: version, id, paths, tool names, rates.
+    pub fn validate(&self, path: &Path) -> Result<()> {
+        if self.format_version != CASE_FORMAT_VERSION {
+            return Err(Error::invalid(
+                path,
+                format!(
+                    "format_version = {} is not supported (this build reads {CASE_FORMAT_VERSION})",
+                    self.format_version
+                ),
+            ));
+        }
+        let id_ok = !self.case_id.is_empty()
+            && self.case_id.len() <= 64
+            && self.case_id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
+        if !id_ok {
+            return Err(Error::invalid(
+                path,
+                format!("case_id {:?} must be 1–64 characters of [A-Za-z0-9_-]", self.case_id),
+            ));
+        }
+        for (key, rel) in self.files.entries() {
+            check_relative(rel).map_err(|m| Error::invalid(path, format!("files.{key}: {m}")))?;
+        }
+        let t = &self.tools;
+        for (role, name) in [("end_effector", &t.end_effector), ("femur", &t.femur), ("tibia", &t.tibia)] {
+            if name.trim().is_empty() {
+                return Err(Error::invalid(path, format!("tools.{role} is empty")));
+            }
+        }
+        if t.end_effector == t.femur || t.end_effector == t.tibia || t.femur == t.tibia {
+            return Err(Error::invalid(path, "tools: each role needs a different tool name"));
+        }
+        let c = &self.clock;
+        for (key, v) in [
+            ("tracker_frame_rate_hz", c.tracker_frame_rate_hz),
+            ("robot_rate_hz", c.robot_rate_hz),
+            ("camera_period_ms", c.camera_period_ms),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(Error::invalid(path, format!("clock.{key} = {v} must be positive")));
+            }
+        }
+        Ok(())
+    }
+
+    /// Absolute path of a file-map entry.
+    pub fn resolve(&self, case_dir: &Path, rel: &str) -> PathBuf {
+        case_dir.join(rel)
+    }
+}
+
+impl FileMap {
+    /// `(key, relative path)` of every present entry, in a fixed order.
+    pub fn entries(&self) -> Vec<(&'static str, &str)> {
+        let opt = [
+            ("ct_dicom", &self.ct_dicom),
+            ("ct_nifti", &self.ct_nifti),
+            ("mr_nifti", &self.mr_nifti),
+            ("robot_csv", &self.robot_csv),
+            ("robot_mcap", &self.robot_mcap),
+            ("rgbd", &self.rgbd),
+        ];
+        let mut v: Vec<(&'static str, &str)> = vec![
+            ("plan", self.plan.as_str()),
+            ("registration", self.registration.as_str()),
+            ("tracking", self.tracking.as_str()),
+            ("console", self.console.as_str()),
+        ];
+        v.extend(opt.iter().filter_map(|(k, p)| p.as_deref().map(|p| (*k, p))));
+        v
+    }
+}
+
+/// A file-map path must be relative, non-empty and stay inside the case folder.
+pub fn check_relative(rel: &str) -> Result<(), String> {
+    if rel.is_empty() {
+        return Err("path is empty".into());
+    }
+    if rel.contains('\\') {
+        return Err(format!("{rel:?} uses '\\'; write paths with '/'"));
+    }
+    let p = Path::new(rel);
+    for c in p.components() {
+        match c {
+            Component::Normal(_) | Component::CurDir => {}
+            Component::ParentDir => return Err(format!("{rel:?} contains '..'")),
+            Component::RootDir | Component::Prefix(_) => {
+                return Err(format!("{rel:?} is absolute; paths are relative to the case folder"));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The six planned resections, in the order the generator cuts them (femur first).
+pub const PLANE_IDS: [&str; 6] = [
+    "distal_femur",
+    "anterior_condyle",
+    "posterior_condyle",
+    "anterior_chamfer",
+    "posterior_chamfer",
+    "tibial",
+];
+
+/// Bone a plane or landmark belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Bone {
+    /// Distal femur.
+    Femur,
+    /// Proximal tibia.
+    Tibia,
+}
+
+/// `plan.json`: the planned resection planes and landmarks in the CT frame (LPS, mm).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Plan {
+    /// Contract version.
+    pub format_version: u32,
+    /// Frame of every coordinate: always `"CT_LPS_mm"`.
+    pub frame: String,
+    /// The six planes.
+    pub planes: Vec<PlannedPlane>,
+    /// Named anatomical landmarks, e.g. `femur_medial_epicondyle`.
+    pub landmarks: BTreeMap<String, Landmark>,
+}
+
+/// One planned resection plane `{x : normal·x = offset_mm}`; the normal points toward the
+/// bone that is removed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlannedPlane {
+    /// One of [`PLANE_IDS`].
+    pub id: String,
+    /// Bone the plane cuts.
+    pub bone: Bone,
+    /// Unit normal (LPS), toward the resected side.
+    pub normal: [f64; 3],
+    /// Signed offset: `normal · x` for every point `x` on the plane, mm.
+    pub offset_mm: f64,
+    /// Planned bone thickness removed, measured along the normal, mm.
+    pub resection_mm: f64,
+    /// Planned saw travel from the entry point along `cut_direction`, mm.
+    pub cut_depth_mm: f64,
+    /// Where the blade enters the bone (on the plane), LPS mm.
+    pub entry_mm: [f64; 3],
+    /// Unit direction of saw travel, in the plane.
+    pub cut_direction: [f64; 3],
+}
+
+/// An anatomical landmark.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Landmark {
+    /// Bone the landmark is on.
+    pub bone: Bone,
+    /// Position, LPS mm.
+    pub position_mm: [f64; 3],
+}
+
+/// `registration.json`: intraoperative registration and calibrations.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Registration {
+    /// Contract version.
+    pub format_version: u32,
+    /// CT (LPS mm) → femur marker frame.
+    pub femur_marker_from_ct: RegisteredTransform,
+    /// CT (LPS mm) → tibia marker frame.
+    pub tibia_marker_from_ct: RegisteredTransform,
+    /// End-effector marker frame → saw blade frame (tool calibration).
+    pub blade_from_ee_marker: RegisteredTransform,
+    /// Tracker (camera) frame → robot base frame, from the robot's registration.
+    pub robot_base_from_tracker: RegisteredTransform,
+    /// MR (its own LPS frame) → CT (LPS); absent when the MR is not registered.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ct_from_mr: Option<RegisteredTransform>,
+}
+
+/// A rigid transform with the residual its registration reported.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RegisteredTransform {
+    /// Row-major 4×4, millimetres.
+    pub matrix: RigidJson,
+    /// Fiducial/surface residual RMS, mm.
+    pub rms_mm: f64,
+    /// How it was obtained, e.g. `"paired-point + ICP"`.
+    pub method: String,
+}
+
+/// Reads a JSON file into `T`, with the line and column of a parse error.
+pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
+    let text = std::fs::read_to_string(path).at(path)?;
+    serde_json::from_str(&text).map_err(|e| {
+        Error::at_line(path, e.line() as u64, format!("column {}: {e}", e.column()))
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn relative_paths_are_enforced() {
+        assert!(check_relative("imaging/ct.nii.gz").is_ok());
+        assert!(check_relative("./plan.json").is_ok());
+        assert!(check_relative("/etc/passwd").unwrap_err().contains("absolute"));
+        assert!(check_relative("a/../../b").unwrap_err().contains(".."));
+        assert!(check_relative("").is_err());
+        assert!(check_relative("a\\b").is_err());
+    }
+}

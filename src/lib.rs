@@ -1,0 +1,18 @@
+//! arthrocut turns recorded robotic knee-arthroplasty cases into versioned Parquet training
+//! datasets for a vision-language-action policy.
+//!
+//! The stages point one way — [`ingest`] ← [`align`] ← [`tokenize`] ← [`export`] ← `cli` —
+//! over the small shared modules [`error`], [`time`] and [`geom`]. [`synth`] writes synthetic
+//! cases with known ground truth; no pipeline stage imports it.
+
+pub mod align;
+pub mod cli;
+pub mod error;
+pub mod export;
+pub mod geom;
+pub mod ingest;
+pub mod synth;
+pub mod time;
+pub mod tokenize;
+
+pub use error::{Error, Result};

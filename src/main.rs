@@ -1,0 +1,7 @@
+//! The `arthrocut` command: a thin shell over [`arthrocut::cli`].
+
+use std::process::ExitCode;
+
+fn main() -> ExitCode {
+    arthrocut::cli::main()
+}
