@@ -54,17 +54,27 @@ pub enum Error {
 impl Error {
     /// An I/O error on `path`.
     pub fn io(path: impl AsRef<Path>, source: std::io::Error) -> Self {
-        Error::Io { path: path.as_ref().to_path_buf(), source }
+        Error::Io {
+            path: path.as_ref().to_path_buf(),
+            source,
+        }
     }
 
     /// `path` holds something the contract forbids.
     pub fn invalid(path: impl AsRef<Path>, message: impl Into<String>) -> Self {
-        Error::Invalid { path: path.as_ref().to_path_buf(), message: message.into() }
+        Error::Invalid {
+            path: path.as_ref().to_path_buf(),
+            message: message.into(),
+        }
     }
 
     /// Line `line` (1-based) of `path` is wrong.
     pub fn at_line(path: impl AsRef<Path>, line: u64, message: impl Into<String>) -> Self {
-        Error::AtLine { path: path.as_ref().to_path_buf(), line, message: message.into() }
+        Error::AtLine {
+            path: path.as_ref().to_path_buf(),
+            line,
+            message: message.into(),
+        }
     }
 
     /// Record `record` of `path` is wrong.

@@ -44,11 +44,15 @@ impl RigidJson {
         let r: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
         let ortho = (r.transpose() * r - Matrix3::identity()).abs().max();
         if ortho > tol {
-            return Err(format!("rotation is not orthonormal (max |RᵀR − I| = {ortho:.3e})"));
+            return Err(format!(
+                "rotation is not orthonormal (max |RᵀR − I| = {ortho:.3e})"
+            ));
         }
         let det = r.determinant();
         if (det - 1.0).abs() > tol {
-            return Err(format!("rotation determinant is {det:.6}, expected +1 (a reflection?)"));
+            return Err(format!(
+                "rotation determinant is {det:.6}, expected +1 (a reflection?)"
+            ));
         }
         let rot = UnitQuaternion::from_matrix(&r);
         let t = Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]);
@@ -76,7 +80,10 @@ impl VolumeGeometry {
             m[(a, a)] = spacing_mm[a];
             m[(a, 3)] = origin_lps_mm[a];
         }
-        VolumeGeometry { dims, lps_from_index: m }
+        VolumeGeometry {
+            dims,
+            lps_from_index: m,
+        }
     }
 
     /// Number of voxels.
@@ -126,7 +133,10 @@ impl VolumeGeometry {
 pub fn rotation_deg(axis: Vector3<f64>, angle_deg: f64) -> Pose {
     Isometry3::from_parts(
         Translation3::identity(),
-        UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle_deg.to_radians()),
+        UnitQuaternion::from_axis_angle(
+            &nalgebra::Unit::new_normalize(axis),
+            angle_deg.to_radians(),
+        ),
     )
 }
 

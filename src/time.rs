@@ -33,13 +33,18 @@ pub struct ClockModel {
 
 impl ClockModel {
     /// The identity map (the reference clock itself).
-    pub const IDENTITY: ClockModel =
-        ClockModel { device_epoch_ns: 0, reference_epoch_ns: 0, skew_ppm: 0.0 };
+    pub const IDENTITY: ClockModel = ClockModel {
+        device_epoch_ns: 0,
+        reference_epoch_ns: 0,
+        skew_ppm: 0.0,
+    };
 
     /// Device time → reference time.
     pub fn to_reference(&self, t_dev_ns: i64) -> i64 {
         let d = (t_dev_ns - self.device_epoch_ns) as f64;
-        self.reference_epoch_ns + (t_dev_ns - self.device_epoch_ns) + (d * self.skew_ppm * 1e-6).round() as i64
+        self.reference_epoch_ns
+            + (t_dev_ns - self.device_epoch_ns)
+            + (d * self.skew_ppm * 1e-6).round() as i64
     }
 
     /// Reference time → device time (exact inverse up to 1 ns rounding).
@@ -67,7 +72,13 @@ mod tests {
             reference_epoch_ns: 1_772_442_840_000_000_000,
             skew_ppm: -17.25,
         };
-        for dt in [0i64, 1, 999_999_999, 3_600 * NS_PER_S, 7_200 * NS_PER_S + 17] {
+        for dt in [
+            0i64,
+            1,
+            999_999_999,
+            3_600 * NS_PER_S,
+            7_200 * NS_PER_S + 17,
+        ] {
             let t_dev = c.device_epoch_ns + dt;
             let t_ref = c.to_reference(t_dev);
             assert!((c.to_device(t_ref) - t_dev).abs() <= 1, "dt={dt}");

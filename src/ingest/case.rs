@@ -161,24 +161,37 @@ impl CaseManifest {
         }
         let id_ok = !self.case_id.is_empty()
             && self.case_id.len() <= 64
-            && self.case_id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
+            && self
+                .case_id
+                .bytes()
+                .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
         if !id_ok {
             return Err(Error::invalid(
                 path,
-                format!("case_id {:?} must be 1–64 characters of [A-Za-z0-9_-]", self.case_id),
+                format!(
+                    "case_id {:?} must be 1–64 characters of [A-Za-z0-9_-]",
+                    self.case_id
+                ),
             ));
         }
         for (key, rel) in self.files.entries() {
             check_relative(rel).map_err(|m| Error::invalid(path, format!("files.{key}: {m}")))?;
         }
         let t = &self.tools;
-        for (role, name) in [("end_effector", &t.end_effector), ("femur", &t.femur), ("tibia", &t.tibia)] {
+        for (role, name) in [
+            ("end_effector", &t.end_effector),
+            ("femur", &t.femur),
+            ("tibia", &t.tibia),
+        ] {
             if name.trim().is_empty() {
                 return Err(Error::invalid(path, format!("tools.{role} is empty")));
             }
         }
         if t.end_effector == t.femur || t.end_effector == t.tibia || t.femur == t.tibia {
-            return Err(Error::invalid(path, "tools: each role needs a different tool name"));
+            return Err(Error::invalid(
+                path,
+                "tools: each role needs a different tool name",
+            ));
         }
         let c = &self.clock;
         for (key, v) in [
@@ -187,7 +200,10 @@ impl CaseManifest {
             ("camera_period_ms", c.camera_period_ms),
         ] {
             if !(v.is_finite() && v > 0.0) {
-                return Err(Error::invalid(path, format!("clock.{key} = {v} must be positive")));
+                return Err(Error::invalid(
+                    path,
+                    format!("clock.{key} = {v} must be positive"),
+                ));
             }
         }
         Ok(())
@@ -216,7 +232,10 @@ impl FileMap {
             ("tracking", self.tracking.as_str()),
             ("console", self.console.as_str()),
         ];
-        v.extend(opt.iter().filter_map(|(k, p)| p.as_deref().map(|p| (*k, p))));
+        v.extend(
+            opt.iter()
+                .filter_map(|(k, p)| p.as_deref().map(|p| (*k, p))),
+        );
         v
     }
 }
@@ -235,7 +254,9 @@ pub fn check_relative(rel: &str) -> Result<(), String> {
             Component::Normal(_) | Component::CurDir => {}
             Component::ParentDir => return Err(format!("{rel:?} contains '..'")),
             Component::RootDir | Component::Prefix(_) => {
-                return Err(format!("{rel:?} is absolute; paths are relative to the case folder"));
+                return Err(format!(
+                    "{rel:?} is absolute; paths are relative to the case folder"
+                ));
             }
         }
     }
@@ -343,9 +364,8 @@ pub struct RegisteredTransform {
 /// Reads a JSON file into `T`, with the line and column of a parse error.
 pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     let text = std::fs::read_to_string(path).at(path)?;
-    serde_json::from_str(&text).map_err(|e| {
-        Error::at_line(path, e.line() as u64, format!("column {}: {e}", e.column()))
-    })
+    serde_json::from_str(&text)
+        .map_err(|e| Error::at_line(path, e.line() as u64, format!("column {}: {e}", e.column())))
 }
 
 #[cfg(test)]
@@ -356,7 +376,11 @@ mod tests {
     fn relative_paths_are_enforced() {
         assert!(check_relative("imaging/ct.nii.gz").is_ok());
         assert!(check_relative("./plan.json").is_ok());
-        assert!(check_relative("/etc/passwd").unwrap_err().contains("absolute"));
+        assert!(
+            check_relative("/etc/passwd")
+                .unwrap_err()
+                .contains("absolute")
+        );
         assert!(check_relative("a/../../b").unwrap_err().contains(".."));
         assert!(check_relative("").is_err());
         assert!(check_relative("a\\b").is_err());
