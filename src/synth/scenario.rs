@@ -248,16 +248,16 @@ impl Scenario {
                 + pacing.move_s;
             pause_s = ((total - busy) / plan.len() as f64).max(pacing.pause_s);
         }
-        // Home: 150 mm above the first stand-off, in the room.
+        // Home: the first stand-off pulled 120 mm back toward the robot and 60 mm up.
         let first = &plan[0];
         let first_standoff = standoff(first, false);
         let room_from_first = world.room_from_anchor(first.bone.into()) * first_standoff;
+        let to_base = world.room_from_base.translation.vector - room_from_first.translation.vector;
+        let back = Vector3::new(to_base.x, to_base.y, 0.0).normalize() * 120.0 + Vector3::z() * 60.0;
         let home = Keyframe {
             anchor: Anchor::Room,
-            pose: Pose::from_parts(
-                Translation3::new(0.0, 0.0, 150.0),
-                UnitQuaternion::identity(),
-            ) * room_from_first,
+            pose: Pose::from_parts(Translation3::from(back), UnitQuaternion::identity())
+                * room_from_first,
         };
         let mut push = |motion, plane, dur_s: f64, from: Keyframe, to: Keyframe, t: &mut i64| {
             let d = ns(dur_s);
@@ -316,8 +316,13 @@ impl Scenario {
             );
             at = stand;
         }
-        push(Motion::Move, None, pacing.move_s, at, home, &mut t);
-        push(Motion::Idle, None, pacing.idle_s, home, home, &mut t);
+        // Park: back to home, turned over if that is the smaller rotation.
+        let now = (world.room_from_anchor(at.anchor) * at.pose).rotation;
+        let over = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
+        let park = Keyframe { anchor: Anchor::Room, pose: home.pose * over };
+        let park = if now.angle_to(&park.pose.rotation) < now.angle_to(&home.pose.rotation) { park } else { home };
+        push(Motion::Move, None, pacing.move_s, at, park, &mut t);
+        push(Motion::Idle, None, pacing.idle_s, park, park, &mut t);
         let duration_ns = t;
         let leg = LegMotion::random(&world, &segments, rng);
         Scenario {
@@ -469,7 +474,7 @@ impl World {
         // The robot stands on the lateral side, the NDI camera across the table, the RGB-D
         // camera on a boom above the knee.
         let base_pos =
-            knee + lateral * (430.0 + j(30.0)) + Vector3::new(120.0 + j(30.0), 0.0, -300.0);
+            knee + lateral * (520.0 + j(30.0)) + Vector3::new(120.0 + j(30.0), 0.0, -250.0);
         let toward_knee = Vector3::new(knee.x - base_pos.x, knee.y - base_pos.y, 0.0).normalize();
         let bx = toward_knee;
         let bz = Vector3::z();
