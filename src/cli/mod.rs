@@ -67,11 +67,22 @@ pub fn main() -> ExitCode {
 /// Runs one parsed command.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Synth { out, seed, profile, noise_free, force } => {
+        Command::Synth {
+            out,
+            seed,
+            profile,
+            noise_free,
+            force,
+        } => {
             if force && out.exists() {
-                std::fs::remove_dir_all(&out).with_context(|| format!("removing {}", out.display()))?;
+                std::fs::remove_dir_all(&out)
+                    .with_context(|| format!("removing {}", out.display()))?;
             }
-            let opts = SynthOptions { profile, seed, noise: !noise_free };
+            let opts = SynthOptions {
+                profile,
+                seed,
+                noise: !noise_free,
+            };
             let start = Instant::now();
             let report = synth::generate(&out, &opts)?;
             print_summary(&report, start.elapsed().as_secs_f64());
@@ -84,31 +95,63 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
 fn demo(dir: PathBuf) -> anyhow::Result<()> {
     let case = dir.join("case");
     if case.exists() {
-        std::fs::remove_dir_all(&case).with_context(|| format!("removing the previous demo case {}", case.display()))?;
+        std::fs::remove_dir_all(&case)
+            .with_context(|| format!("removing the previous demo case {}", case.display()))?;
     }
     println!("arthrocut demo: synthesizing the default case (profile small, seed {DEMO_SEED})");
     let start = Instant::now();
     let report = synth::generate(&case, &SynthOptions::new(Profile::Small, DEMO_SEED))?;
     print_summary(&report, start.elapsed().as_secs_f64());
     let manifest = CaseManifest::read(&case)?;
-    println!("case contract: {} validated (case {}, {:?} knee)", case.join("case.toml").display(), manifest.case_id, manifest.knee_side);
+    println!(
+        "case contract: {} validated (case {}, {:?} knee)",
+        case.join("case.toml").display(),
+        manifest.case_id,
+        manifest.knee_side
+    );
     println!("\nfiles:");
     for (key, rel) in manifest.files.entries() {
         let path = case.join(rel);
         println!("  {key:<13} {rel:<26} {:>10}", human_bytes(du(&path)));
     }
-    println!("  {:<13} {:<26} {:>10}", "ground truth", "ground_truth/", human_bytes(du(&case.join("ground_truth"))));
-    println!("\nNext stages (align, tokenize, export) arrive with their issues; the case is at {}", case.display());
+    println!(
+        "  {:<13} {:<26} {:>10}",
+        "ground truth",
+        "ground_truth/",
+        human_bytes(du(&case.join("ground_truth")))
+    );
+    println!(
+        "\nNext stages (align, tokenize, export) arrive with their issues; the case is at {}",
+        case.display()
+    );
     Ok(())
 }
 
 fn print_summary(r: &SynthReport, seconds: f64) {
-    println!("wrote case {} ({:?} knee, {:.1} s of surgery) to {} in {seconds:.1} s", r.case_id, r.knee_side, r.duration_s, r.case_dir.display());
+    println!(
+        "wrote case {} ({:?} knee, {:.1} s of surgery) to {} in {seconds:.1} s",
+        r.case_id,
+        r.knee_side,
+        r.duration_s,
+        r.case_dir.display()
+    );
     println!("  CT: {} DICOM slices + NIfTI; MR: NIfTI", r.ct_slices);
-    println!("  tracker: {} frames × 3 tools, {} dropouts", r.tracker_frames, r.tracker_dropouts);
-    println!("  robot: {} controller samples (RTDE CSV + ROS 2 MCAP)", r.robot_samples);
-    println!("  RGB-D: {} frame pairs written, {} dropped", r.rgbd_frames, r.rgbd_dropped);
-    println!("  console: {} events, {} motion commands", r.console_events, r.commands);
+    println!(
+        "  tracker: {} frames × 3 tools, {} dropouts",
+        r.tracker_frames, r.tracker_dropouts
+    );
+    println!(
+        "  robot: {} controller samples (RTDE CSV + ROS 2 MCAP)",
+        r.robot_samples
+    );
+    println!(
+        "  RGB-D: {} frame pairs written, {} dropped",
+        r.rgbd_frames, r.rgbd_dropped
+    );
+    println!(
+        "  console: {} events, {} motion commands",
+        r.console_events, r.commands
+    );
 }
 
 fn du(path: &std::path::Path) -> u64 {

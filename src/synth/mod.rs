@@ -34,7 +34,7 @@ use crate::error::{Error, IoContext, Result};
 use crate::geom::{Pose, RigidJson, VolumeGeometry};
 use crate::ingest::case::{
     CASE_FORMAT_VERSION, CaseManifest, ClockHints, FileMap, KneeSide, McapTopics, Plan,
-    Registration, RegisteredTransform, RobotInfo, ToolRoles,
+    RegisteredTransform, Registration, RobotInfo, ToolRoles,
 };
 use crate::time::{ClockModel, NS_PER_S};
 
@@ -86,15 +86,22 @@ impl Profile {
     pub fn params(self) -> ProfileParams {
         match self {
             Profile::Tiny => ProfileParams {
-                ct_dims: [80, 80, 64],
-                ct_spacing_mm: [1.8, 1.8, 2.5],
+                ct_dims: [64, 64, 56],
+                ct_spacing_mm: [2.2, 2.2, 2.8],
                 mr_dims: [64, 64, 36],
                 mr_spacing_mm: [2.4, 2.4, 4.0],
                 camera_size: [160, 120],
                 camera_period_ms: 1000.0,
                 camera_drop_fraction: 0.06,
                 robot_rate_hz: 125.0,
-                pacing: Pacing { idle_s: 1.0, move_s: 1.2, align_s: 0.8, feed_mm_s: 25.0, retract_s: 0.8, pause_s: 0.4 },
+                pacing: Pacing {
+                    idle_s: 1.0,
+                    move_s: 0.9,
+                    align_s: 0.6,
+                    feed_mm_s: 40.0,
+                    retract_s: 0.6,
+                    pause_s: 0.3,
+                },
                 target_duration_s: None,
                 occlusions_per_min: 3.0,
                 tracker_sync_s: 1.0,
@@ -109,7 +116,14 @@ impl Profile {
                 camera_period_ms: 500.0,
                 camera_drop_fraction: 0.02,
                 robot_rate_hz: 500.0,
-                pacing: Pacing { idle_s: 3.0, move_s: 2.5, align_s: 1.5, feed_mm_s: 8.0, retract_s: 1.5, pause_s: 6.0 },
+                pacing: Pacing {
+                    idle_s: 3.0,
+                    move_s: 2.5,
+                    align_s: 1.5,
+                    feed_mm_s: 8.0,
+                    retract_s: 1.5,
+                    pause_s: 6.0,
+                },
                 target_duration_s: None,
                 occlusions_per_min: 2.0,
                 tracker_sync_s: 2.0,
@@ -124,7 +138,14 @@ impl Profile {
                 camera_period_ms: 1090.0,
                 camera_drop_fraction: 0.01,
                 robot_rate_hz: 500.0,
-                pacing: Pacing { idle_s: 10.0, move_s: 5.0, align_s: 3.0, feed_mm_s: 3.0, retract_s: 3.0, pause_s: 20.0 },
+                pacing: Pacing {
+                    idle_s: 10.0,
+                    move_s: 5.0,
+                    align_s: 3.0,
+                    feed_mm_s: 3.0,
+                    retract_s: 3.0,
+                    pause_s: 20.0,
+                },
                 target_duration_s: Some(1200.0),
                 occlusions_per_min: 1.5,
                 tracker_sync_s: 5.0,
@@ -148,7 +169,11 @@ pub struct SynthOptions {
 impl SynthOptions {
     /// Noisy case of `profile` with `seed`.
     pub fn new(profile: Profile, seed: u64) -> Self {
-        SynthOptions { profile, seed, noise: true }
+        SynthOptions {
+            profile,
+            seed,
+            noise: true,
+        }
     }
 }
 
@@ -274,7 +299,10 @@ pub struct GeometryJson {
 impl From<&VolumeGeometry> for GeometryJson {
     fn from(g: &VolumeGeometry) -> Self {
         let m = g.lps_from_index;
-        GeometryJson { dims: g.dims, lps_from_index: std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)])) }
+        GeometryJson {
+            dims: g.dims,
+            lps_from_index: std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)])),
+        }
     }
 }
 
@@ -300,7 +328,8 @@ pub struct TrueAction {
 }
 
 fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
-    let mut s = serde_json::to_string_pretty(value).map_err(|e| Error::invalid(path, e.to_string()))?;
+    let mut s =
+        serde_json::to_string_pretty(value).map_err(|e| Error::invalid(path, e.to_string()))?;
     s.push('\n');
     std::fs::write(path, s).at(path)
 }
@@ -320,7 +349,10 @@ pub fn generate(out: &Path, opts: &SynthOptions) -> Result<SynthReport> {
     if out.exists() {
         let empty = std::fs::read_dir(out).at(out)?.next().is_none();
         if !empty {
-            return Err(Error::invalid(out, "output folder exists and is not empty; choose another or remove it"));
+            return Err(Error::invalid(
+                out,
+                "output folder exists and is not empty; choose another or remove it",
+            ));
         }
         std::fs::remove_dir(out).at(out)?;
     }
@@ -341,11 +373,25 @@ pub fn generate(out: &Path, opts: &SynthOptions) -> Result<SynthReport> {
 fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
     let seed = opts.seed;
     let params = opts.profile.params();
-    mkdirs(dir, &["imaging", "tracking", "robot", "rgbd", "console", "ground_truth"])?;
+    mkdirs(
+        dir,
+        &[
+            "imaging",
+            "tracking",
+            "robot",
+            "rgbd",
+            "console",
+            "ground_truth",
+        ],
+    )?;
     let mut rng = rng_for(seed, "case");
 
     // --- Patient, anatomy, plan -------------------------------------------------------
-    let side = if rng.random_range(0.0..1.0) < 0.6 { KneeSide::Right } else { KneeSide::Left };
+    let side = if rng.random_range(0.0..1.0) < 0.6 {
+        KneeSide::Right
+    } else {
+        KneeSide::Left
+    };
     let lateral_x = if side == KneeSide::Right { -1.0 } else { 1.0 };
     let knee_ct = Point3::new(
         lateral_x * (95.0 + rng.random_range(-10.0..10.0)),
@@ -379,10 +425,21 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
     let ur_probe = |sc: &Scenario| kinematics::ur5e(sc.world.flange_from_tcp);
     let mut attempt = 0;
     let scenario = loop {
-        let label = if attempt == 0 { "scenario".to_string() } else { format!("scenario/{attempt}") };
-        let sc = Scenario::build(&anatomy, &planes, &params.pacing, params.target_duration_s, &mut rng_for(seed, &label));
+        let label = if attempt == 0 {
+            "scenario".to_string()
+        } else {
+            format!("scenario/{attempt}")
+        };
+        let sc = Scenario::build(
+            &anatomy,
+            &planes,
+            &params.pacing,
+            params.target_duration_s,
+            &mut rng_for(seed, &label),
+        );
         let period = (1e9 / params.robot_rate_hz) as i64;
-        let times = (-400_000_000 / period..(sc.duration_ns + 400_000_000) / period).map(|k| k * period);
+        let times =
+            (-400_000_000 / period..(sc.duration_ns + 400_000_000) / period).map(|k| k * period);
         match robot::follow(&ur_probe(&sc), &sc, times) {
             Ok(_) => break sc,
             Err(_) if attempt < 16 => attempt += 1,
@@ -454,7 +511,11 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
     // --- Registration and case.toml ------------------------------------------------------
     let w = &scenario.world;
     let ct_from_mr = Pose::from_parts(
-        Translation3::new(rng.random_range(-15.0..15.0), rng.random_range(-30.0..-10.0), rng.random_range(40.0..80.0)),
+        Translation3::new(
+            rng.random_range(-15.0..15.0),
+            rng.random_range(-30.0..-10.0),
+            rng.random_range(40.0..80.0),
+        ),
         UnitQuaternion::from_euler_angles(
             rng.random_range(-6.0f64..6.0).to_radians(),
             rng.random_range(-4.0f64..4.0).to_radians(),
@@ -475,7 +536,13 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
         ct_from_mr: Some(reg(&ct_from_mr, 0.9, "rigid mutual information")),
     };
     let tools = tracking::standard_tools();
-    let tool_name = |role| tools.iter().find(|t| t.role == role).map(|t| t.name.clone()).unwrap_or_default();
+    let tool_name = |role| {
+        tools
+            .iter()
+            .find(|t| t.role == role)
+            .map(|t| t.name.clone())
+            .unwrap_or_default()
+    };
     let manifest = CaseManifest {
         format_version: CASE_FORMAT_VERSION,
         case_id: case_id.clone(),
@@ -503,8 +570,15 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
             robot_rate_hz: params.robot_rate_hz,
             camera_period_ms: params.camera_period_ms,
         },
-        robot: RobotInfo { model: "UR5e".into(), csv_format: "ur_rtde".into(), joints: 6 },
-        mcap: Some(McapTopics { joint_states: "/joint_states".into(), tcp_pose: "/tcp_pose".into() }),
+        robot: RobotInfo {
+            model: "UR5e".into(),
+            csv_format: "ur_rtde".into(),
+            joints: 6,
+        },
+        mcap: Some(McapTopics {
+            joint_states: "/joint_states".into(),
+            tcp_pose: "/tcp_pose".into(),
+        }),
     };
     let p = dir.join("case.toml");
     std::fs::write(&p, manifest.to_toml()).at(&p)?;
@@ -526,15 +600,35 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
     drop(stored);
     let mr_centre = ct_from_mr.inverse() * knee_ct;
     let mr_geom = imaging::mr_geometry(params.mr_dims, params.mr_spacing_mm, mr_centre);
-    let mr = imaging::mr_values(&anatomy, &mr_geom, &ct_from_mr, sub_seed(seed, "mr-noise"), opts.noise);
+    let mr = imaging::mr_values(
+        &anatomy,
+        &mr_geom,
+        &ct_from_mr,
+        sub_seed(seed, "mr-noise"),
+        opts.noise,
+    );
     imaging::write_mr(&dir.join(layout::MR_NIFTI), &mr_geom, &mr)?;
     drop(mr);
 
     // --- Tracking -----------------------------------------------------------------------
-    let third_cut = scenario.segments.iter().filter(|s| s.motion == Motion::Cut).nth(2);
+    let third_cut = scenario
+        .segments
+        .iter()
+        .filter(|s| s.motion == Motion::Cut)
+        .nth(2);
     let forced = third_cut.map(|s| reference_start_ns + (s.t0_ns + s.t1_ns) / 2);
-    let dropouts = tracking::draw_dropouts(&tools, &tracker, forced, params.occlusions_per_min, &mut rng_for(seed, "dropouts"));
-    let noise = opts.noise.then_some(TrackingNoise { translation_mm: 0.1, rotation_deg: 0.03, marker_mm: 0.08 });
+    let dropouts = tracking::draw_dropouts(
+        &tools,
+        &tracker,
+        forced,
+        params.occlusions_per_min,
+        &mut rng_for(seed, "dropouts"),
+    );
+    let noise = opts.noise.then_some(TrackingNoise {
+        translation_mm: 0.1,
+        rotation_deg: 0.03,
+        marker_mm: 0.08,
+    });
     let truth_csv = tracking::write_ndi_csv(
         &dir.join(layout::TRACKING),
         &scenario,
@@ -552,15 +646,26 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
     let mut events = Vec::new();
     let mut srng = rng_for(seed, "sync");
     let sync_min_delay_ns = 400_000;
-    let mut t = tracker.clock.to_reference(tracker.device_ns(tracker.frames[0])) + NS_PER_S / 2;
-    let tracker_end = tracker.clock.to_reference(tracker.device_ns(tracker.frames[1]));
+    let mut t = tracker
+        .clock
+        .to_reference(tracker.device_ns(tracker.frames[0]))
+        + NS_PER_S / 2;
+    let tracker_end = tracker
+        .clock
+        .to_reference(tracker.device_ns(tracker.frames[1]));
     while t < tracker_end - NS_PER_S / 2 {
         // The frame whose timestamp is just before t, announced when it arrives.
         let dev = tracker.clock.to_device(t);
-        let f = tracker.epoch_frame as i64 + ((dev - tracker.clock.device_epoch_ns) as f64 / frame_period_ns).floor() as i64;
+        let f = tracker.epoch_frame as i64
+            + ((dev - tracker.clock.device_epoch_ns) as f64 / frame_period_ns).floor() as i64;
         let stamp_ref = tracker.clock.to_reference(tracker.device_ns(f as u64));
-        let delay = sync_min_delay_ns + (-(1.0 - srng.random_range(0.0..1.0f64)).ln() * 1.2e6) as i64;
-        events.push(Event::new(stamp_ref + delay, "sync", json!({"source": "tracker", "frame": f})));
+        let delay =
+            sync_min_delay_ns + (-(1.0 - srng.random_range(0.0..1.0f64)).ln() * 1.2e6) as i64;
+        events.push(Event::new(
+            stamp_ref + delay,
+            "sync",
+            json!({"source": "tracker", "frame": f}),
+        ));
         t += (params.tracker_sync_s * 1e9) as i64;
     }
     let mut robot_syncs = Vec::new();
@@ -568,13 +673,25 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
     let mut t = reference_start_ns + NS_PER_S / 4;
     while t < reference_start_ns + duration_ns {
         value ^= 1;
-        let s = DoSync { command_ref_ns: t, value, delay_ns: srng.random_range(600_000..1_800_000) };
+        let s = DoSync {
+            command_ref_ns: t,
+            value,
+            delay_ns: srng.random_range(600_000..1_800_000),
+        };
         robot_syncs.push(s);
-        events.push(Event::new(t, "sync", json!({"source": "robot", "signal": "digital_out_0", "value": value})));
+        events.push(Event::new(
+            t,
+            "sync",
+            json!({"source": "robot", "signal": "digital_out_0", "value": value}),
+        ));
         t += (params.robot_sync_s * 1e9) as i64 + srng.random_range(-50_000_000..50_000_000);
     }
     let mut actions = Vec::new();
-    events.push(Event::new(reference_start_ns - NS_PER_S, "case_start", json!({"software": "ArthroConsole 4.2.1", "case_id": case_id})));
+    events.push(Event::new(
+        reference_start_ns - NS_PER_S,
+        "case_start",
+        json!({"software": "ArthroConsole 4.2.1", "case_id": case_id}),
+    ));
     events.push(Event::new(
         reference_start_ns - NS_PER_S / 2,
         "note",
@@ -586,7 +703,11 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
         let plane = seg.plane.map(|p| &planes[p]);
         let starts_plane = seg.motion == Motion::Move && plane.is_some();
         if starts_plane {
-            events.push(Event::new(t0, "phase_start", json!({"phase": format!("{}_resection", plane.map_or("", |p| p.id.as_str()))})));
+            events.push(Event::new(
+                t0,
+                "phase_start",
+                json!({"phase": format!("{}_resection", plane.map_or("", |p| p.id.as_str()))}),
+            ));
         }
         let bone_of = |k: &scenario::Keyframe| match k.anchor {
             scenario::Anchor::Tibia => crate::ingest::case::Bone::Tibia,
@@ -606,8 +727,16 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
                 _ => scenario.room_from_ct(bone, seg.t0_ns) * seg.to.pose,
             };
             let target = scenario.room_from_ct(bone, seg.t0_ns).inverse() * room_from_target;
-            let target_mm: [f64; 3] = target.translation.vector.map(|v| (v * 1000.0).round() / 1000.0).into();
-            let bone_name = if bone == crate::ingest::case::Bone::Tibia { "tibia" } else { "femur" };
+            let target_mm: [f64; 3] = target
+                .translation
+                .vector
+                .map(|v| (v * 1000.0).round() / 1000.0)
+                .into();
+            let bone_name = if bone == crate::ingest::case::Bone::Tibia {
+                "tibia"
+            } else {
+                "femur"
+            };
             let depth = (seg.motion == Motion::Cut).then(|| plane.map_or(0.0, |p| p.cut_depth_mm));
             let mut fields = json!({"command": command, "bone": bone_name, "target_mm": target_mm});
             if let Some(p) = plane {
@@ -633,16 +762,30 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
         }
         let ends_plane = seg.motion == Motion::Pause;
         if ends_plane {
-            events.push(Event::new(t1, "phase_end", json!({"phase": format!("{}_resection", plane.map_or("", |p| p.id.as_str()))})));
+            events.push(Event::new(
+                t1,
+                "phase_end",
+                json!({"phase": format!("{}_resection", plane.map_or("", |p| p.id.as_str()))}),
+            ));
         }
         let _ = i;
     }
-    events.push(Event::new(reference_start_ns + duration_ns + NS_PER_S / 2, "case_end", json!({})));
+    events.push(Event::new(
+        reference_start_ns + duration_ns + NS_PER_S / 2,
+        "case_end",
+        json!({}),
+    ));
     let console_events = console::write_console(&dir.join(layout::CONSOLE), events)?;
 
     // --- Robot --------------------------------------------------------------------------
     let ur = kinematics::ur5e(w.flange_from_tcp);
-    let samples = robot::sample_robot(&ur, &scenario, reference_start_ns, &robot_truth, &robot_syncs)?;
+    let samples = robot::sample_robot(
+        &ur,
+        &scenario,
+        reference_start_ns,
+        &robot_truth,
+        &robot_syncs,
+    )?;
     robot::write_rtde_csv(&dir.join(layout::ROBOT_CSV), &samples)?;
     let topics = mcap_write::McapTopicNames {
         joint_states: "/joint_states".into(),
@@ -658,23 +801,47 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
         .map(String::from),
         base_frame: "base".into(),
     };
-    robot::write_mcap(&dir.join(layout::ROBOT_MCAP), &samples, &topics, sub_seed(seed, "mcap"))?;
+    robot::write_mcap(
+        &dir.join(layout::ROBOT_MCAP),
+        &samples,
+        &topics,
+        sub_seed(seed, "mcap"),
+    )?;
     let robot_samples = samples.len();
     drop(samples);
 
     // --- RGB-D --------------------------------------------------------------------------
     let [cw, chh] = params.camera_size;
     let k = rgbd::intrinsics(cw, chh);
-    let calib = RgbdCalibration { color: k.clone(), depth: k.clone(), depth_scale: 0.001, device: "Intel RealSense D435 (depth aligned to color)".into() };
+    let calib = RgbdCalibration {
+        color: k.clone(),
+        depth: k.clone(),
+        depth_scale: 0.001,
+        device: "Intel RealSense D435 (depth aligned to color)".into(),
+    };
     write_json(&dir.join(layout::RGBD).join("intrinsics.json"), &calib)?;
-    let scene = Scene { anatomy: &anatomy, scenario: &scenario, intrinsics: &k };
-    let rgbd_frames = rgbd::write_rgbd(&dir.join(layout::RGBD), &scene, &camera, reference_start_ns, sub_seed(seed, "rgbd"), opts.noise)?;
+    let scene = Scene {
+        anatomy: &anatomy,
+        scenario: &scenario,
+        intrinsics: &k,
+    };
+    let rgbd_frames = rgbd::write_rgbd(
+        &dir.join(layout::RGBD),
+        &scene,
+        &camera,
+        reference_start_ns,
+        sub_seed(seed, "rgbd"),
+        opts.noise,
+    )?;
 
     // --- Ground truth -------------------------------------------------------------------
     let gt = dir.join("ground_truth");
     write_json(&gt.join("actions.json"), &actions)?;
     write_json(&gt.join("dropouts.json"), &dropouts)?;
-    write_json(&gt.join("frame_drops.json"), &json!({"dropped_counters": camera.dropped}))?;
+    write_json(
+        &gt.join("frame_drops.json"),
+        &json!({"dropped_counters": camera.dropped}),
+    )?;
     let truth = Truth {
         format_version: 1,
         options: opts.clone(),

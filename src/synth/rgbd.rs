@@ -96,7 +96,8 @@ impl Scene<'_> {
         let mut bodies = Vec::new();
         for s in [Structure::Femur, Structure::Tibia, Structure::Fibula] {
             let Some(bone) = s.carried_by() else { continue };
-            let room_from_anat = self.scenario.room_from_ct(bone, t_rel_ns) * self.anatomy.ct_from_anat;
+            let room_from_anat =
+                self.scenario.room_from_ct(bone, t_rel_ns) * self.anatomy.ct_from_anat;
             let anat_from_camera = room_from_anat.inverse() * room_from_camera;
             bodies.push((anat_from_camera, s));
         }
@@ -143,7 +144,11 @@ impl Scene<'_> {
                     let z_mm = t * dir_cam.z;
                     // Grazing surfaces return nothing, as on a real stereo depth camera.
                     if lambert > 0.12 && z_mm < 65_000.0 {
-                        let noisy = if noise { z_mm * (1.0 + 0.0015 * unit.sample(rng)) } else { z_mm };
+                        let noisy = if noise {
+                            z_mm * (1.0 + 0.0015 * unit.sample(rng))
+                        } else {
+                            z_mm
+                        };
                         depth[i] = noisy.round().clamp(1.0, 65_535.0) as u16;
                     }
                 } else {
@@ -155,15 +160,28 @@ impl Scene<'_> {
     }
 }
 
-fn write_png(path: &Path, w: u32, h: u32, color: png::ColorType, depth: png::BitDepth, data: &[u8]) -> Result<()> {
+fn write_png(
+    path: &Path,
+    w: u32,
+    h: u32,
+    color: png::ColorType,
+    depth: png::BitDepth,
+    data: &[u8],
+) -> Result<()> {
     let file = File::create(path).at(path)?;
     let mut enc = png::Encoder::new(BufWriter::new(file), w, h);
     enc.set_color(color);
     enc.set_depth(depth);
     enc.set_compression(png::Compression::Fast);
-    let mut writer = enc.write_header().map_err(|e| Error::invalid(path, e.to_string()))?;
-    writer.write_image_data(data).map_err(|e| Error::invalid(path, e.to_string()))?;
-    writer.finish().map_err(|e| Error::invalid(path, e.to_string()))
+    let mut writer = enc
+        .write_header()
+        .map_err(|e| Error::invalid(path, e.to_string()))?;
+    writer
+        .write_image_data(data)
+        .map_err(|e| Error::invalid(path, e.to_string()))?;
+    writer
+        .finish()
+        .map_err(|e| Error::invalid(path, e.to_string()))
 }
 
 /// Renders and writes every non-dropped frame plus `frames.csv`.
@@ -191,16 +209,32 @@ pub fn write_rgbd(
         let arrival = truth.clock.to_reference(t_dev) + truth.min_arrival_delay_ns + jitter;
         rows.push((counter, t_dev, arrival));
     }
-    rows.par_iter().try_for_each(|&(counter, t_dev, _)| -> Result<()> {
-        let t_rel = truth.clock.to_reference(t_dev) - reference_start_ns;
-        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ counter.wrapping_mul(0x9E37_79B9_7F4A_7C15));
-        let (color, depth) = scene.render(t_rel, &mut rng, noise);
-        let cp = dir.join(format!("color/{counter:06}.png"));
-        write_png(&cp, k.width, k.height, png::ColorType::Rgb, png::BitDepth::Eight, &color)?;
-        let bytes: Vec<u8> = depth.iter().flat_map(|v| v.to_be_bytes()).collect();
-        let dp = dir.join(format!("depth/{counter:06}.png"));
-        write_png(&dp, k.width, k.height, png::ColorType::Grayscale, png::BitDepth::Sixteen, &bytes)
-    })?;
+    rows.par_iter()
+        .try_for_each(|&(counter, t_dev, _)| -> Result<()> {
+            let t_rel = truth.clock.to_reference(t_dev) - reference_start_ns;
+            let mut rng =
+                ChaCha8Rng::seed_from_u64(seed ^ counter.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+            let (color, depth) = scene.render(t_rel, &mut rng, noise);
+            let cp = dir.join(format!("color/{counter:06}.png"));
+            write_png(
+                &cp,
+                k.width,
+                k.height,
+                png::ColorType::Rgb,
+                png::BitDepth::Eight,
+                &color,
+            )?;
+            let bytes: Vec<u8> = depth.iter().flat_map(|v| v.to_be_bytes()).collect();
+            let dp = dir.join(format!("depth/{counter:06}.png"));
+            write_png(
+                &dp,
+                k.width,
+                k.height,
+                png::ColorType::Grayscale,
+                png::BitDepth::Sixteen,
+                &bytes,
+            )
+        })?;
     let mut csv = String::from("frame_counter,hw_timestamp_ms,arrival_unix_ns,color,depth\n");
     for (counter, t_dev, arrival) in &rows {
         let _ = writeln!(
@@ -232,7 +266,10 @@ pub fn intrinsics(width: u32, height: u32) -> Intrinsics {
 
 /// Projects a camera-frame point to pixel coordinates (for tests).
 pub fn project(k: &Intrinsics, p_cam: &Point3<f64>) -> (f64, f64) {
-    (k.fx * p_cam.x / p_cam.z + k.ppx, k.fy * p_cam.y / p_cam.z + k.ppy)
+    (
+        k.fx * p_cam.x / p_cam.z + k.ppx,
+        k.fy * p_cam.y / p_cam.z + k.ppy,
+    )
 }
 
 /// The camera pose in the tracker frame (truth).

@@ -63,7 +63,17 @@ fn initial_solution(ur: &Ur, target: &Pose) -> Result<[f64; 6], IkError> {
     use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI};
     let mut last = Err(IkError::NonFinite);
     let mut best: Option<(f64, [f64; 6])> = None;
-    for q1 in [0.0, FRAC_PI_2, -FRAC_PI_2, PI, -PI + 0.01, FRAC_PI_4, -FRAC_PI_4, 3.0 * FRAC_PI_4, -3.0 * FRAC_PI_4] {
+    for q1 in [
+        0.0,
+        FRAC_PI_2,
+        -FRAC_PI_2,
+        PI,
+        -PI + 0.01,
+        FRAC_PI_4,
+        -FRAC_PI_4,
+        3.0 * FRAC_PI_4,
+        -3.0 * FRAC_PI_4,
+    ] {
         for q2 in [-FRAC_PI_2, -FRAC_PI_4, -3.0 * FRAC_PI_4] {
             for q3 in [FRAC_PI_2, -FRAC_PI_2, FRAC_PI_4, -FRAC_PI_4] {
                 for q5 in [FRAC_PI_2, -FRAC_PI_2] {
@@ -72,7 +82,9 @@ fn initial_solution(ur: &Ur, target: &Pose) -> Result<[f64; 6], IkError> {
                         match ur.solve_ik(target, &seed) {
                             // Start with every joint in (−π, π]: the most room either way.
                             Ok(q) => {
-                                let q = q.map(|a| a - std::f64::consts::TAU * (a / std::f64::consts::TAU).round());
+                                let q = q.map(|a| {
+                                    a - std::f64::consts::TAU * (a / std::f64::consts::TAU).round()
+                                });
                                 let cost: f64 = q.iter().map(|a| a.abs()).fold(0.0, f64::max);
                                 if best.as_ref().is_none_or(|(c, _)| cost < *c) {
                                     best = Some((cost, q));
@@ -110,7 +122,11 @@ fn torques(q: &[f64; 6], cutting: bool, t_s: f64) -> [f64; 6] {
 
 /// Follows the scenario's blade with inverse kinematics at the given case times (ns after
 /// the case start), warm-starting every solve from the previous joints.
-pub fn follow(ur: &Ur, scenario: &Scenario, times_rel_ns: impl Iterator<Item = i64>) -> Result<Vec<[f64; 6]>> {
+pub fn follow(
+    ur: &Ur,
+    scenario: &Scenario,
+    times_rel_ns: impl Iterator<Item = i64>,
+) -> Result<Vec<[f64; 6]>> {
     let mut out: Vec<[f64; 6]> = Vec::with_capacity(times_rel_ns.size_hint().0);
     for t_rel in times_rel_ns {
         let target = scenario.base_from_blade(t_rel);
@@ -165,7 +181,9 @@ pub fn sample_robot(
     for (k, q) in joints.into_iter().enumerate() {
         let t_ref = truth.clock.to_reference(t_dev(k));
         let t_rel = t_ref - reference_start_ns;
-        while next_sync < syncs.len() && syncs[next_sync].command_ref_ns + syncs[next_sync].delay_ns <= t_ref {
+        while next_sync < syncs.len()
+            && syncs[next_sync].command_ref_ns + syncs[next_sync].delay_ns <= t_ref
+        {
             digital_out = syncs[next_sync].value as u32;
             next_sync += 1;
         }
@@ -206,7 +224,14 @@ fn push6(line: &mut String, v: &[f64; 6]) {
 pub fn write_rtde_csv(path: &Path, samples: &[RobotSample]) -> Result<()> {
     let mut s = String::with_capacity(samples.len() * 420 + 1024);
     s.push_str("timestamp");
-    for name in ["target_q", "actual_q", "actual_qd", "actual_current", "target_moment", "actual_TCP_pose"] {
+    for name in [
+        "target_q",
+        "actual_q",
+        "actual_qd",
+        "actual_current",
+        "target_moment",
+        "actual_TCP_pose",
+    ] {
         for i in 0..6 {
             let _ = write!(s, " {name}_{i}");
         }
@@ -214,7 +239,12 @@ pub fn write_rtde_csv(path: &Path, samples: &[RobotSample]) -> Result<()> {
     s.push_str(" actual_digital_output_bits robot_mode safety_status\n");
     for (k, r) in samples.iter().enumerate() {
         let next = samples.get(k + 1).unwrap_or(r);
-        let _ = write!(s, "{}.{:06}", r.t_dev_ns / 1_000_000_000, (r.t_dev_ns % 1_000_000_000) / 1000);
+        let _ = write!(
+            s,
+            "{}.{:06}",
+            r.t_dev_ns / 1_000_000_000,
+            (r.t_dev_ns % 1_000_000_000) / 1000
+        );
         push6(&mut s, &next.q);
         push6(&mut s, &r.q);
         push6(&mut s, &r.qd);
@@ -230,7 +260,12 @@ pub fn write_rtde_csv(path: &Path, samples: &[RobotSample]) -> Result<()> {
 }
 
 /// Writes the ROS 2 recording of the same samples; `log_time` is the host receive time.
-pub fn write_mcap(path: &Path, samples: &[RobotSample], topics: &McapTopicNames, seed: u64) -> Result<()> {
+pub fn write_mcap(
+    path: &Path,
+    samples: &[RobotSample],
+    topics: &McapTopicNames,
+    seed: u64,
+) -> Result<()> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let msgs: Vec<RobotMsg> = samples
         .iter()

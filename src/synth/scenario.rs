@@ -253,7 +253,8 @@ impl Scenario {
         let first_standoff = standoff(first, false);
         let room_from_first = world.room_from_anchor(first.bone.into()) * first_standoff;
         let to_base = world.room_from_base.translation.vector - room_from_first.translation.vector;
-        let back = Vector3::new(to_base.x, to_base.y, 0.0).normalize() * 120.0 + Vector3::z() * 60.0;
+        let back =
+            Vector3::new(to_base.x, to_base.y, 0.0).normalize() * 120.0 + Vector3::z() * 60.0;
         let home = Keyframe {
             anchor: Anchor::Room,
             pose: Pose::from_parts(Translation3::from(back), UnitQuaternion::identity())
@@ -319,8 +320,15 @@ impl Scenario {
         // Park: back to home, turned over if that is the smaller rotation.
         let now = (world.room_from_anchor(at.anchor) * at.pose).rotation;
         let over = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
-        let park = Keyframe { anchor: Anchor::Room, pose: home.pose * over };
-        let park = if now.angle_to(&park.pose.rotation) < now.angle_to(&home.pose.rotation) { park } else { home };
+        let park = Keyframe {
+            anchor: Anchor::Room,
+            pose: home.pose * over,
+        };
+        let park = if now.angle_to(&park.pose.rotation) < now.angle_to(&home.pose.rotation) {
+            park
+        } else {
+            home
+        };
         push(Motion::Move, None, pacing.move_s, at, park, &mut t);
         push(Motion::Idle, None, pacing.idle_s, park, park, &mut t);
         let duration_ns = t;

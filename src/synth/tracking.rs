@@ -43,24 +43,42 @@ pub fn standard_tools() -> Vec<ToolSpec> {
         markers_mm: markers.to_vec(),
     };
     vec![
-        t(ToolRole::EndEffector, "SawArray-8700449", 1, "3A1C2F77", [
-            [0.0, 0.0, 0.0],
-            [0.0, 50.0, 0.0],
-            [-25.0, 100.0, 0.0],
-            [40.0, 65.0, 0.0],
-        ]),
-        t(ToolRole::Femur, "FemurArray-8700339", 2, "3A1C2F91", [
-            [0.0, 0.0, 0.0],
-            [0.0, 28.59, 41.02],
-            [0.0, 0.0, 88.0],
-            [0.0, -44.32, 40.45],
-        ]),
-        t(ToolRole::Tibia, "TibiaArray-8700340", 3, "3A1C2FA4", [
-            [0.0, 0.0, 0.0],
-            [0.0, 0.0, 50.0],
-            [0.0, 25.0, 100.0],
-            [0.0, -25.0, 135.0],
-        ]),
+        t(
+            ToolRole::EndEffector,
+            "SawArray-8700449",
+            1,
+            "3A1C2F77",
+            [
+                [0.0, 0.0, 0.0],
+                [0.0, 50.0, 0.0],
+                [-25.0, 100.0, 0.0],
+                [40.0, 65.0, 0.0],
+            ],
+        ),
+        t(
+            ToolRole::Femur,
+            "FemurArray-8700339",
+            2,
+            "3A1C2F91",
+            [
+                [0.0, 0.0, 0.0],
+                [0.0, 28.59, 41.02],
+                [0.0, 0.0, 88.0],
+                [0.0, -44.32, 40.45],
+            ],
+        ),
+        t(
+            ToolRole::Tibia,
+            "TibiaArray-8700340",
+            3,
+            "3A1C2FA4",
+            [
+                [0.0, 0.0, 0.0],
+                [0.0, 0.0, 50.0],
+                [0.0, 25.0, 100.0],
+                [0.0, -25.0, 135.0],
+            ],
+        ),
     ]
 }
 
@@ -116,7 +134,8 @@ pub struct TrackerTruth {
 impl TrackerTruth {
     /// Device time of frame `f` (`Time [sec]` is locked to the frame counter).
     pub fn device_ns(&self, f: u64) -> i64 {
-        self.clock.device_epoch_ns + ((f as f64 - self.epoch_frame as f64) * self.frame_period_ns).round() as i64
+        self.clock.device_epoch_ns
+            + ((f as f64 - self.epoch_frame as f64) * self.frame_period_ns).round() as i64
     }
 
     /// Reference time at which frame `f`'s poses were physically measured.
@@ -157,7 +176,11 @@ pub fn draw_dropouts(
             if f + len >= f1 as f64 - fps {
                 break;
             }
-            let state = if rng.random_range(0.0..1.0) < 0.65 { LossState::Missing } else { LossState::TooFewMarkers };
+            let state = if rng.random_range(0.0..1.0) < 0.65 {
+                LossState::Missing
+            } else {
+                LossState::TooFewMarkers
+            };
             out.push(Dropout {
                 role: tool.role,
                 tool: tool.name.clone(),
@@ -170,11 +193,20 @@ pub fn draw_dropouts(
         if let (ToolRole::EndEffector, Some(t_ref)) = (tool.role, forced_ee_ref_ns) {
             // Frame measured nearest t_ref.
             let dev = truth.clock.to_device(t_ref + truth.latency_ns);
-            let fc = truth.epoch_frame as f64 + (dev - truth.clock.device_epoch_ns) as f64 / truth.frame_period_ns;
+            let fc = truth.epoch_frame as f64
+                + (dev - truth.clock.device_epoch_ns) as f64 / truth.frame_period_ns;
             let first = (fc - 0.2 * fps).round() as u64;
             let last = (fc + 0.2 * fps).round() as u64;
-            out.retain(|d| d.role != tool.role || d.last_frame + 2 < first || d.first_frame > last + 2);
-            out.push(Dropout { role: tool.role, tool: tool.name.clone(), first_frame: first, last_frame: last, state: LossState::Missing });
+            out.retain(|d| {
+                d.role != tool.role || d.last_frame + 2 < first || d.first_frame > last + 2
+            });
+            out.push(Dropout {
+                role: tool.role,
+                tool: tool.name.clone(),
+                first_frame: first,
+                last_frame: last,
+                state: LossState::Missing,
+            });
         }
     }
     out.sort_by_key(|d| (d.role as u8, d.first_frame));
@@ -200,8 +232,11 @@ pub fn write_ndi_csv(
 ) -> Result<String> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let unit = Normal::new(0.0, 1.0).expect("unit normal");
-    let mut out = String::with_capacity(((truth.frames[1] - truth.frames[0]) as usize + 1) * 260 * tools.len());
-    let mut truth_csv = String::from("frame,t_measured_ref_ns,tool,q0,qx,qy,qz,tx_mm,ty_mm,tz_mm\n");
+    let mut out = String::with_capacity(
+        ((truth.frames[1] - truth.frames[0]) as usize + 1) * 260 * tools.len(),
+    );
+    let mut truth_csv =
+        String::from("frame,t_measured_ref_ns,tool,q0,qx,qy,qz,tx_mm,ty_mm,tz_mm\n");
     out.push_str("Tools");
     for t in tools {
         let _ = write!(out, ",Port 0x{:02X}: {}  s/n:{}", t.port, t.name, t.serial);
@@ -217,22 +252,35 @@ pub fn write_ndi_csv(
         let t_rel = t_meas - reference_start_ns;
         let _ = write!(out, "{}", tools.len());
         for tool in tools {
-            let _ = write!(out, ",Port 0x{:02X}: {}  s/n:{},{},{},1", tool.port, tool.name, tool.serial, f, fmt_time(t_dev));
+            let _ = write!(
+                out,
+                ",Port 0x{:02X}: {}  s/n:{},{},{},1",
+                tool.port,
+                tool.name,
+                tool.serial,
+                f,
+                fmt_time(t_dev)
+            );
             let pose = scenario.tracker_from_tool(tool.role, t_rel);
             let q = canonical(pose.rotation);
             let tv = pose.translation.vector;
             let _ = writeln!(
                 truth_csv,
-                "{f},{t_meas},{},{:.9},{:.9},{:.9},{:.9},{:.6},{:.6},{:.6}",
+                "{f},{t_meas},{},{:.8},{:.8},{:.8},{:.8},{:.5},{:.5},{:.5}",
                 tool.name, q.w, q.i, q.j, q.k, tv.x, tv.y, tv.z
             );
-            let lost = dropouts.iter().find(|d| d.role == tool.role && (d.first_frame..=d.last_frame).contains(&f));
+            let lost = dropouts
+                .iter()
+                .find(|d| d.role == tool.role && (d.first_frame..=d.last_frame).contains(&f));
             let (measured, marker_noise) = match noise {
                 Some(n) => {
                     let mut g = || unit.sample(&mut rng);
                     let dt = Vector3::new(g(), g(), g()) * n.translation_mm;
                     let dr = Vector3::new(g(), g(), g()) * n.rotation_deg.to_radians();
-                    let m = Pose::from_parts((tv + dt).into(), UnitQuaternion::from_scaled_axis(dr) * pose.rotation);
+                    let m = Pose::from_parts(
+                        (tv + dt).into(),
+                        UnitQuaternion::from_scaled_axis(dr) * pose.rotation,
+                    );
                     (m, n.marker_mm)
                 }
                 None => (pose, 0.0),
@@ -250,7 +298,10 @@ pub fn write_ndi_csv(
                             let p = pose * Point3::from(Vector3::from(*m));
                             let _ = write!(out, ",OK,{:.2},{:.2},{:.2}", p.x, p.y, p.z);
                         } else {
-                            let _ = write!(out, ",Missing,{NDI_SENTINEL},{NDI_SENTINEL},{NDI_SENTINEL}");
+                            let _ = write!(
+                                out,
+                                ",Missing,{NDI_SENTINEL},{NDI_SENTINEL},{NDI_SENTINEL}"
+                            );
                         }
                     }
                 }
@@ -262,19 +313,42 @@ pub fn write_ndi_csv(
                     for m in &tool.markers_mm {
                         let p = pose * Point3::from(Vector3::from(*m));
                         let e = if marker_noise > 0.0 {
-                            Vector3::new(unit.sample(&mut rng), unit.sample(&mut rng), unit.sample(&mut rng)) * marker_noise
+                            Vector3::new(
+                                unit.sample(&mut rng),
+                                unit.sample(&mut rng),
+                                unit.sample(&mut rng),
+                            ) * marker_noise
                         } else {
                             Vector3::zeros()
                         };
                         sq += e.norm_squared();
-                        let state = if tool.role == ToolRole::Femur && f % 97 < 3 { "Off Angle" } else { "OK" };
-                        let _ = write!(markers, ",{state},{:.2},{:.2},{:.2}", p.x + e.x, p.y + e.y, p.z + e.z);
+                        let state = if tool.role == ToolRole::Femur && f % 97 < 3 {
+                            "Off Angle"
+                        } else {
+                            "OK"
+                        };
+                        let _ = write!(
+                            markers,
+                            ",{state},{:.2},{:.2},{:.2}",
+                            p.x + e.x,
+                            p.y + e.y,
+                            p.z + e.z
+                        );
                     }
                     let rms = (sq / tool.markers_mm.len() as f64).sqrt();
                     let _ = write!(
                         out,
                         ",OK,{:.6},{:.6},{:.6},{:.6},{:.3},{:.3},{:.3},{:.4},{}{}",
-                        q.w, q.i, q.j, q.k, t.x, t.y, t.z, rms, tool.markers_mm.len(), markers
+                        q.w,
+                        q.i,
+                        q.j,
+                        q.k,
+                        t.x,
+                        t.y,
+                        t.z,
+                        rms,
+                        tool.markers_mm.len(),
+                        markers
                     );
                 }
             }
