@@ -1,0 +1,155 @@
+//! Shared harness for the integration tests: run the `arthrocut` binary, make temporary
+//! folders, and small readers for the case files used to check the generator's physics.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use arthrocut::geom::Pose;
+use nalgebra::{Quaternion, Translation3, UnitQuaternion};
+
+/// The seed of the committed `fixtures/tiny` case.
+pub const FIXTURE_SEED: u64 = 7;
+
+/// Path of the committed tiny case.
+pub fn fixture() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/tiny")
+}
+
+/// Output of one CLI run.
+pub struct Run {
+    /// Exit status was success.
+    pub ok: bool,
+    /// Standard output.
+    pub stdout: String,
+    /// Standard error.
+    pub stderr: String,
+}
+
+/// Runs the `arthrocut` binary with `args`.
+pub fn arthrocut(args: &[&str]) -> Run {
+    let out = Command::new(env!("CARGO_BIN_EXE_arthrocut")).args(args).output().expect("binary runs");
+    Run {
+        ok: out.status.success(),
+        stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
+        stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
+    }
+}
+
+/// A temporary folder removed at the end of the test.
+pub fn tempdir() -> tempfile::TempDir {
+    tempfile::Builder::new().prefix("arthrocut-test-").tempdir().expect("temp dir")
+}
+
+/// A noise-free tiny case generated once per test binary.
+pub fn noise_free_case() -> &'static Path {
+    static CASE: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
+    let (_, p) = CASE.get_or_init(|| {
+        let dir = tempdir();
+        let case = dir.path().join("case");
+        let seed = FIXTURE_SEED.to_string();
+        let r = arthrocut(&["synth", "--out", case.to_str().unwrap(), "--profile", "tiny", "--seed", &seed, "--noise-free"]);
+        assert!(r.ok, "synth failed: {}", r.stderr);
+        (dir, case)
+    });
+    p
+}
+
+/// One tool's row in an NDI Track CSV.
+#[derive(Debug, Clone)]
+pub struct NdiSample {
+    /// Frame counter.
+    pub frame: u64,
+    /// `Time [sec]` as integer ns.
+    pub t_dev_ns: i64,
+    /// Tool name from the Port cell.
+    pub tool: String,
+    /// State text.
+    pub state: String,
+    /// Pose when the state is OK.
+    pub pose: Option<Pose>,
+}
+
+fn parse_time_ns(s: &str) -> i64 {
+    let (a, b) = s.split_once('.').unwrap_or((s, "0"));
+    let frac = format!("{b:0<9}");
+    a.parse::<i64>().unwrap() * 1_000_000_000 + frac[..9].parse::<i64>().unwrap()
+}
+
+/// Minimal NDI Track CSV reader for tests (the pipeline's reader lives in `ingest`).
+pub fn read_ndi(path: &Path) -> Vec<NdiSample> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.split("\r\n").filter(|l| !l.is_empty());
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let starts: Vec<usize> = header.iter().enumerate().filter(|(_, c)| c.starts_with("Port ")).map(|(i, _)| i).collect();
+    let mut out = Vec::new();
+    for line in lines {
+        let c: Vec<&str> = line.split(',').collect();
+        assert_eq!(c.len(), header.len(), "row width");
+        for &s in &starts {
+            let tool = c[s].split(": ").nth(1).unwrap().split("  s/n").next().unwrap().to_string();
+            let num = |k: usize| c[s + k].parse::<f64>().unwrap();
+            let state = c[s + 4].to_string();
+            let pose = (state == "OK").then(|| {
+                let q = UnitQuaternion::from_quaternion(Quaternion::new(num(5), num(6), num(7), num(8)));
+                Pose::from_parts(Translation3::new(num(9), num(10), num(11)), q)
+            });
+            out.push(NdiSample { frame: c[s + 1].parse().unwrap(), t_dev_ns: parse_time_ns(c[s + 2]), tool, state, pose });
+        }
+    }
+    out
+}
+
+/// One RTDE row: timestamp (ns), actual_q, TCP pose (mm, rotation vector).
+#[derive(Debug, Clone)]
+pub struct RtdeRow {
+    /// Controller time, ns.
+    pub t_dev_ns: i64,
+    /// actual_q.
+    pub q: [f64; 6],
+    /// actual_TCP_pose: x, y, z (mm) and rotation vector (rad).
+    pub tcp: [f64; 6],
+    /// actual_digital_output_bits.
+    pub digital_out: u32,
+}
+
+/// Minimal RTDE CSV reader for tests.
+pub fn read_rtde(path: &Path) -> Vec<RtdeRow> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(' ').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap_or_else(|| panic!("column {name}"));
+    let q0 = col("actual_q_0");
+    let p0 = col("actual_TCP_pose_0");
+    let dout = col("actual_digital_output_bits");
+    lines
+        .map(|l| {
+            let c: Vec<&str> = l.split(' ').collect();
+            let f = |i: usize| c[i].parse::<f64>().unwrap();
+            let mut tcp: [f64; 6] = std::array::from_fn(|i| f(p0 + i));
+            for v in &mut tcp[..3] {
+                *v *= 1000.0;
+            }
+            RtdeRow { t_dev_ns: parse_time_ns(c[0]), q: std::array::from_fn(|i| f(q0 + i)), tcp, digital_out: c[dout].parse().unwrap() }
+        })
+        .collect()
+}
+
+/// Every file below `root`, relative, sorted.
+pub fn tree(root: &Path) -> Vec<PathBuf> {
+    fn walk(root: &Path, dir: &Path, out: &mut Vec<PathBuf>) {
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                walk(root, &p, out);
+            } else {
+                out.push(p.strip_prefix(root).unwrap().to_path_buf());
+            }
+        }
+    }
+    let mut v = Vec::new();
+    walk(root, root, &mut v);
+    v.sort();
+    v
+}
