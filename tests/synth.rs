@@ -18,14 +18,26 @@ fn regenerating_the_fixture_gives_identical_bytes() {
     let dir = tempdir();
     let out = dir.path().join("tiny");
     let seed = FIXTURE_SEED.to_string();
-    let r = arthrocut(&["synth", "--out", out.to_str().unwrap(), "--profile", "tiny", "--seed", &seed]);
+    let r = arthrocut(&[
+        "synth",
+        "--out",
+        out.to_str().unwrap(),
+        "--profile",
+        "tiny",
+        "--seed",
+        &seed,
+    ]);
     assert!(r.ok, "{}", r.stderr);
     let (want, got) = (tree(&fixture()), tree(&out));
     assert_eq!(want, got, "file lists differ");
     for rel in &want {
         let a = std::fs::read(fixture().join(rel)).unwrap();
         let b = std::fs::read(out.join(rel)).unwrap();
-        assert!(a == b, "{} differs from the committed fixture", rel.display());
+        assert!(
+            a == b,
+            "{} differs from the committed fixture",
+            rel.display()
+        );
     }
 }
 
@@ -45,9 +57,19 @@ fn the_fixture_satisfies_the_case_contract() {
 fn synth_refuses_a_non_empty_output_folder() {
     let dir = tempdir();
     std::fs::write(dir.path().join("keep.txt"), "x").unwrap();
-    let r = arthrocut(&["synth", "--out", dir.path().to_str().unwrap(), "--profile", "tiny"]);
+    let r = arthrocut(&[
+        "synth",
+        "--out",
+        dir.path().to_str().unwrap(),
+        "--profile",
+        "tiny",
+    ]);
     assert!(!r.ok);
-    assert!(r.stderr.contains(dir.path().to_str().unwrap()) && r.stderr.contains("not empty"), "{}", r.stderr);
+    assert!(
+        r.stderr.contains(dir.path().to_str().unwrap()) && r.stderr.contains("not empty"),
+        "{}",
+        r.stderr
+    );
     assert!(dir.path().join("keep.txt").exists(), "nothing was removed");
     let bad = arthrocut(&["synth", "--out", "/tmp/x", "--profile", "huge"]);
     assert!(!bad.ok && bad.stderr.contains("huge"), "{}", bad.stderr);
@@ -68,8 +90,14 @@ fn robot_tcp_columns_equal_forward_kinematics_of_the_joints() {
         worst_rad = worst_rad.max(fk.rotation.angle_to(&logged_r));
     }
     // The CSV keeps 7 decimals (0.1 µm, 1e-7 rad); a 1 m arm amplifies joint rounding.
-    assert!(worst_mm < 2e-3, "TCP position differs from FK(q) by {worst_mm} mm");
-    assert!(worst_rad < 1e-5, "TCP rotation differs from FK(q) by {worst_rad} rad");
+    assert!(
+        worst_mm < 2e-3,
+        "TCP position differs from FK(q) by {worst_mm} mm"
+    );
+    assert!(
+        worst_rad < 1e-5,
+        "TCP rotation differs from FK(q) by {worst_rad} rad"
+    );
 }
 
 /// Frames whose poses were measured during a CUT, with the plane being cut.
@@ -111,7 +139,9 @@ fn blade_to_plane(case: &std::path::Path) -> Vec<(f64, f64)> {
             arthrocut::ingest::case::Bone::Femur => (&m.tools.femur, femur_marker_from_ct),
             arthrocut::ingest::case::Bone::Tibia => (&m.tools.tibia, tibia_marker_from_ct),
         };
-        let (Some(ee), Some(bone)) = (tools[&m.tools.end_effector], tools[bone_tool]) else { continue };
+        let (Some(ee), Some(bone)) = (tools[&m.tools.end_effector], tools[bone_tool]) else {
+            continue;
+        };
         let ct_from_blade = (bone * marker_from_ct).inverse() * ee * blade_from_marker.inverse();
         let n = Vector3::from(plane.normal);
         let o = ct_from_blade * Point3::origin();
@@ -129,7 +159,10 @@ fn blade_lies_in_the_planned_plane_during_every_cut() {
     assert!(exact.len() > 100, "{} tracked cut frames", exact.len());
     let worst_mm = exact.iter().map(|d| d.0.abs()).fold(0.0, f64::max);
     let worst_deg = exact.iter().map(|d| d.1).fold(0.0, f64::max);
-    assert!(worst_mm < 0.01 && worst_deg < 0.005, "noise-free: {worst_mm} mm, {worst_deg}°");
+    assert!(
+        worst_mm < 0.01 && worst_deg < 0.005,
+        "noise-free: {worst_mm} mm, {worst_deg}°"
+    );
     // With tracker noise (0.1 mm, 0.03° per axis on each of two tools) the error is noise.
     let noisy = blade_to_plane(&fixture());
     let rms = (noisy.iter().map(|d| d.0 * d.0).sum::<f64>() / noisy.len() as f64).sqrt();
@@ -144,10 +177,18 @@ fn ndi_end_effector_equals_robot_tcp_after_undoing_the_clocks() {
     let truth = synth::read_truth(case).unwrap();
     let m = CaseManifest::read(case).unwrap();
     let reg: Registration = read_json(&case.join(&m.files.registration)).unwrap();
-    let tracker_from_base = reg.robot_base_from_tracker.matrix.to_pose(1e-6).unwrap().inverse();
+    let tracker_from_base = reg
+        .robot_base_from_tracker
+        .matrix
+        .to_pose(1e-6)
+        .unwrap()
+        .inverse();
     let blade_from_marker = reg.blade_from_ee_marker.matrix.to_pose(1e-6).unwrap();
     let robot = read_rtde(&case.join(m.files.robot_csv.as_ref().unwrap()));
-    let robot_t: Vec<i64> = robot.iter().map(|r| truth.robot.clock.to_reference(r.t_dev_ns)).collect();
+    let robot_t: Vec<i64> = robot
+        .iter()
+        .map(|r| truth.robot.clock.to_reference(r.t_dev_ns))
+        .collect();
     let tcp = |r: &RtdeRow| {
         Pose::from_parts(
             nalgebra::Translation3::new(r.tcp[0], r.tcp[1], r.tcp[2]),
@@ -157,10 +198,15 @@ fn ndi_end_effector_equals_robot_tcp_after_undoing_the_clocks() {
     let mut checked = 0;
     let (mut worst_mm, mut worst_deg) = (0.0f64, 0.0f64);
     for s in read_ndi(&case.join(&m.files.tracking)) {
-        let (true, Some(ndi)) = (s.tool == m.tools.end_effector, s.pose) else { continue };
+        let (true, Some(ndi)) = (s.tool == m.tools.end_effector, s.pose) else {
+            continue;
+        };
         // Undo the tracker clock and its latency: when was this pose physically measured?
         let t_dev = truth.tracker.device_ns(s.frame);
-        assert_eq!(t_dev, s.t_dev_ns, "Time [sec] is locked to the frame counter");
+        assert_eq!(
+            t_dev, s.t_dev_ns,
+            "Time [sec] is locked to the frame counter"
+        );
         let t = truth.tracker.clock.to_reference(t_dev) - truth.tracker.latency_ns;
         let k = robot_t.partition_point(|&x| x <= t);
         if k == 0 || k >= robot.len() {
@@ -181,11 +227,16 @@ fn ndi_end_effector_equals_robot_tcp_after_undoing_the_clocks() {
 
 #[test]
 fn tracker_dropouts_occur_exactly_where_ground_truth_says() {
-    let dropouts: Vec<synth::tracking::Dropout> = read_json(&fixture().join("ground_truth/dropouts.json")).unwrap();
+    let dropouts: Vec<synth::tracking::Dropout> =
+        read_json(&fixture().join("ground_truth/dropouts.json")).unwrap();
     assert!(!dropouts.is_empty());
     let mut want: BTreeSet<(String, u64, String)> = BTreeSet::new();
     for d in &dropouts {
-        let state = serde_json::to_value(d.state).unwrap().as_str().unwrap().to_string();
+        let state = serde_json::to_value(d.state)
+            .unwrap()
+            .as_str()
+            .unwrap()
+            .to_string();
         for f in d.first_frame..=d.last_frame {
             want.insert((d.tool.clone(), f, state.clone()));
         }
@@ -197,18 +248,37 @@ fn tracker_dropouts_occur_exactly_where_ground_truth_says() {
         .collect();
     assert_eq!(want, got);
     // The end-effector loses tracking in the middle of the third cut, as truth says.
-    let third = &cut_frames(&fixture()).iter().filter(|c| c.1 == PLANE_IDS[2]).map(|c| c.0).collect::<Vec<_>>();
-    let ee = dropouts.iter().filter(|d| d.role == synth::scenario::ToolRole::EndEffector);
-    assert!(ee.clone().any(|d| third.contains(&d.first_frame) && third.contains(&d.last_frame)));
+    let third = &cut_frames(&fixture())
+        .iter()
+        .filter(|c| c.1 == PLANE_IDS[2])
+        .map(|c| c.0)
+        .collect::<Vec<_>>();
+    let ee = dropouts
+        .iter()
+        .filter(|d| d.role == synth::scenario::ToolRole::EndEffector);
+    assert!(
+        ee.clone()
+            .any(|d| third.contains(&d.first_frame) && third.contains(&d.last_frame))
+    );
 }
 
 #[test]
 fn camera_frames_and_drops_match_ground_truth() {
     let truth = synth::read_truth(&fixture()).unwrap();
     let csv = std::fs::read_to_string(fixture().join("rgbd/frames.csv")).unwrap();
-    let counters: Vec<u64> = csv.lines().skip(1).map(|l| l.split(',').next().unwrap().parse().unwrap()).collect();
-    let all: Vec<u64> = (0..truth.camera.captured).map(|n| truth.camera.first_counter + n).collect();
-    let kept: Vec<u64> = all.iter().copied().filter(|c| !truth.camera.dropped.contains(c)).collect();
+    let counters: Vec<u64> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').next().unwrap().parse().unwrap())
+        .collect();
+    let all: Vec<u64> = (0..truth.camera.captured)
+        .map(|n| truth.camera.first_counter + n)
+        .collect();
+    let kept: Vec<u64> = all
+        .iter()
+        .copied()
+        .filter(|c| !truth.camera.dropped.contains(c))
+        .collect();
     assert_eq!(counters, kept);
     assert!(!truth.camera.dropped.is_empty());
     for line in csv.lines().skip(1) {
@@ -217,9 +287,19 @@ fn camera_frames_and_drops_match_ground_truth() {
         let hw_ns = (c[1].parse::<f64>().unwrap() * 1e6).round() as i64;
         let arrival: i64 = c[2].parse().unwrap();
         let capture_ref = truth.camera.clock.to_reference(hw_ns);
-        assert_eq!(hw_ns, truth.camera.first_device_ns + (counter - truth.camera.first_counter) as i64 * truth.camera.period_ns);
-        assert!(arrival - capture_ref >= truth.camera.min_arrival_delay_ns, "arrival after capture");
-        assert!(fixture().join("rgbd").join(c[3]).exists() && fixture().join("rgbd").join(c[4]).exists());
+        assert_eq!(
+            hw_ns,
+            truth.camera.first_device_ns
+                + (counter - truth.camera.first_counter) as i64 * truth.camera.period_ns
+        );
+        assert!(
+            arrival - capture_ref >= truth.camera.min_arrival_delay_ns,
+            "arrival after capture"
+        );
+        assert!(
+            fixture().join("rgbd").join(c[3]).exists()
+                && fixture().join("rgbd").join(c[4]).exists()
+        );
     }
 }
 
@@ -227,12 +307,22 @@ fn camera_frames_and_drops_match_ground_truth() {
 fn sync_events_pair_console_and_device_clocks() {
     let truth = synth::read_truth(&fixture()).unwrap();
     let console = std::fs::read_to_string(fixture().join("console/console.jsonl")).unwrap();
-    let events: Vec<serde_json::Value> = console.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let events: Vec<serde_json::Value> = console
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     let mut tracker_syncs = 0;
-    for e in events.iter().filter(|e| e["type"] == "sync" && e["source"] == "tracker") {
+    for e in events
+        .iter()
+        .filter(|e| e["type"] == "sync" && e["source"] == "tracker")
+    {
         let f = e["frame"].as_u64().unwrap();
-        let delay = e["t_ns"].as_i64().unwrap() - truth.tracker.clock.to_reference(truth.tracker.device_ns(f));
-        assert!(delay >= truth.tracker_sync_min_delay_ns && delay < 20_000_000, "sync delay {delay} ns");
+        let delay = e["t_ns"].as_i64().unwrap()
+            - truth.tracker.clock.to_reference(truth.tracker.device_ns(f));
+        assert!(
+            delay >= truth.tracker_sync_min_delay_ns && delay < 20_000_000,
+            "sync delay {delay} ns"
+        );
         tracker_syncs += 1;
     }
     assert!(tracker_syncs >= 20);
@@ -240,7 +330,10 @@ fn sync_events_pair_console_and_device_clocks() {
     let rows = read_rtde(&fixture().join("robot/rtde.csv"));
     for s in &truth.robot_syncs {
         let at = s.command_ref_ns + s.delay_ns;
-        let first = rows.iter().find(|r| truth.robot.clock.to_reference(r.t_dev_ns) >= at).unwrap();
+        let first = rows
+            .iter()
+            .find(|r| truth.robot.clock.to_reference(r.t_dev_ns) >= at)
+            .unwrap();
         assert_eq!(first.digital_out, s.value as u32);
     }
     // Console times never decrease; seq numbers count up.

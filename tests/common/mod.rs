@@ -29,7 +29,10 @@ pub struct Run {
 
 /// Runs the `arthrocut` binary with `args`.
 pub fn arthrocut(args: &[&str]) -> Run {
-    let out = Command::new(env!("CARGO_BIN_EXE_arthrocut")).args(args).output().expect("binary runs");
+    let out = Command::new(env!("CARGO_BIN_EXE_arthrocut"))
+        .args(args)
+        .output()
+        .expect("binary runs");
     Run {
         ok: out.status.success(),
         stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
@@ -39,7 +42,10 @@ pub fn arthrocut(args: &[&str]) -> Run {
 
 /// A temporary folder removed at the end of the test.
 pub fn tempdir() -> tempfile::TempDir {
-    tempfile::Builder::new().prefix("arthrocut-test-").tempdir().expect("temp dir")
+    tempfile::Builder::new()
+        .prefix("arthrocut-test-")
+        .tempdir()
+        .expect("temp dir")
 }
 
 /// A noise-free tiny case generated once per test binary.
@@ -49,7 +55,16 @@ pub fn noise_free_case() -> &'static Path {
         let dir = tempdir();
         let case = dir.path().join("case");
         let seed = FIXTURE_SEED.to_string();
-        let r = arthrocut(&["synth", "--out", case.to_str().unwrap(), "--profile", "tiny", "--seed", &seed, "--noise-free"]);
+        let r = arthrocut(&[
+            "synth",
+            "--out",
+            case.to_str().unwrap(),
+            "--profile",
+            "tiny",
+            "--seed",
+            &seed,
+            "--noise-free",
+        ]);
         assert!(r.ok, "synth failed: {}", r.stderr);
         (dir, case)
     });
@@ -82,20 +97,43 @@ pub fn read_ndi(path: &Path) -> Vec<NdiSample> {
     let text = std::fs::read_to_string(path).unwrap();
     let mut lines = text.split("\r\n").filter(|l| !l.is_empty());
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let starts: Vec<usize> = header.iter().enumerate().filter(|(_, c)| c.starts_with("Port ")).map(|(i, _)| i).collect();
+    let starts: Vec<usize> = header
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| c.starts_with("Port "))
+        .map(|(i, _)| i)
+        .collect();
     let mut out = Vec::new();
     for line in lines {
         let c: Vec<&str> = line.split(',').collect();
         assert_eq!(c.len(), header.len(), "row width");
         for &s in &starts {
-            let tool = c[s].split(": ").nth(1).unwrap().split("  s/n").next().unwrap().to_string();
+            let tool = c[s]
+                .split(": ")
+                .nth(1)
+                .unwrap()
+                .split("  s/n")
+                .next()
+                .unwrap()
+                .to_string();
             let num = |k: usize| c[s + k].parse::<f64>().unwrap();
             let state = c[s + 4].to_string();
             let pose = (state == "OK").then(|| {
-                let q = UnitQuaternion::from_quaternion(Quaternion::new(num(5), num(6), num(7), num(8)));
+                let q = UnitQuaternion::from_quaternion(Quaternion::new(
+                    num(5),
+                    num(6),
+                    num(7),
+                    num(8),
+                ));
                 Pose::from_parts(Translation3::new(num(9), num(10), num(11)), q)
             });
-            out.push(NdiSample { frame: c[s + 1].parse().unwrap(), t_dev_ns: parse_time_ns(c[s + 2]), tool, state, pose });
+            out.push(NdiSample {
+                frame: c[s + 1].parse().unwrap(),
+                t_dev_ns: parse_time_ns(c[s + 2]),
+                tool,
+                state,
+                pose,
+            });
         }
     }
     out
@@ -119,7 +157,12 @@ pub fn read_rtde(path: &Path) -> Vec<RtdeRow> {
     let text = std::fs::read_to_string(path).unwrap();
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap().split(' ').collect();
-    let col = |name: &str| header.iter().position(|h| *h == name).unwrap_or_else(|| panic!("column {name}"));
+    let col = |name: &str| {
+        header
+            .iter()
+            .position(|h| *h == name)
+            .unwrap_or_else(|| panic!("column {name}"))
+    };
     let q0 = col("actual_q_0");
     let p0 = col("actual_TCP_pose_0");
     let dout = col("actual_digital_output_bits");
@@ -131,7 +174,12 @@ pub fn read_rtde(path: &Path) -> Vec<RtdeRow> {
             for v in &mut tcp[..3] {
                 *v *= 1000.0;
             }
-            RtdeRow { t_dev_ns: parse_time_ns(c[0]), q: std::array::from_fn(|i| f(q0 + i)), tcp, digital_out: c[dout].parse().unwrap() }
+            RtdeRow {
+                t_dev_ns: parse_time_ns(c[0]),
+                q: std::array::from_fn(|i| f(q0 + i)),
+                tcp,
+                digital_out: c[dout].parse().unwrap(),
+            }
         })
         .collect()
 }

@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# The whole test suite, as README.md gives it: installs the independent Python readers
+# (pydicom, nibabel, mcap, rosbags, Pillow, jsonschema) into .venv, then runs cargo test.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+if [ ! -x .venv/bin/python ]; then
+  python3 -m venv .venv
+fi
+.venv/bin/python -m pip install --quiet --disable-pip-version-check -r tests/python/requirements.txt
+export ARTHROCUT_PYTHON="$PWD/.venv/bin/python"
+cargo test --locked
