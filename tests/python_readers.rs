@@ -31,8 +31,16 @@ fn check(case: &Path) {
         .arg(root.join("schemas"))
         .output()
         .expect("python runs");
-    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-    assert!(out.status.success(), "independent readers rejected {}:\n{text}", case.display());
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        out.status.success(),
+        "independent readers rejected {}:\n{text}",
+        case.display()
+    );
 }
 
 #[test]
@@ -44,7 +52,15 @@ fn independent_readers_accept_the_fixture() {
 fn independent_readers_accept_a_small_case() {
     let dir = tempdir();
     let case = dir.path().join("small");
-    let r = arthrocut(&["synth", "--out", case.to_str().unwrap(), "--profile", "small", "--seed", "3"]);
+    let r = arthrocut(&[
+        "synth",
+        "--out",
+        case.to_str().unwrap(),
+        "--profile",
+        "small",
+        "--seed",
+        "3",
+    ]);
     assert!(r.ok, "{}", r.stderr);
     check(&case);
 }

@@ -347,6 +347,10 @@ pub struct Registration {
     /// MR (its own LPS frame) → CT (LPS); absent when the MR is not registered.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ct_from_mr: Option<RegisteredTransform>,
+    /// Tracker frame → RGB-D camera frame (x right, y down, z forward), from the camera's
+    /// extrinsic calibration; absent when the camera is not calibrated to the tracker.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera_from_tracker: Option<RegisteredTransform>,
 }
 
 /// A rigid transform with the residual its registration reported.

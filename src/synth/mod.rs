@@ -534,6 +534,11 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
         blade_from_ee_marker: reg(&w.blade_from_ee_marker, 0.12, "pivot + plane calibration"),
         robot_base_from_tracker: reg(&w.base_from_tracker(), 0.25, "hand-eye (AX = XB)"),
         ct_from_mr: Some(reg(&ct_from_mr, 0.9, "rigid mutual information")),
+        camera_from_tracker: Some(reg(
+            &rgbd::camera_from_tracker(&scenario),
+            0.6,
+            "checkerboard + tracked pointer",
+        )),
     };
     let tools = tracking::standard_tools();
     let tool_name = |role| {

@@ -132,6 +132,10 @@ pub struct World {
     pub room_from_ct_tibia: Pose,
     /// Knee flexion during surgery, deg.
     pub flexion_deg: f64,
+    /// A point on the knee's flexion axis, CT mm.
+    pub flexion_centre_ct_mm: [f64; 3],
+    /// The flexion axis (anatomical x), CT frame.
+    pub flexion_axis_ct: [f64; 3],
     /// Saw calibration: blade from end-effector marker.
     #[serde(with = "pose_json")]
     pub blade_from_ee_marker: Pose,
@@ -539,6 +543,11 @@ impl World {
             room_from_ct_femur,
             room_from_ct_tibia,
             flexion_deg: flex,
+            flexion_centre_ct_mm: (anatomy.ct_from_anat
+                * Point3::from(Vector3::from(anatomy.flexion_centre)))
+            .coords
+            .into(),
+            flexion_axis_ct: (anatomy.ct_from_anat.rotation * Vector3::x()).into(),
             blade_from_ee_marker,
             femur_marker_from_ct,
             tibia_marker_from_ct,
@@ -555,13 +564,15 @@ impl World {
         }
     }
 
-    /// A small extra tibial flexion about the tibia CT frame's medial–lateral axis.
+    /// A small extra tibial flexion about the knee's medial–lateral axis (CT frame).
     fn tibia_wobble(&self, deg: f64) -> Pose {
         if deg == 0.0 {
             return Pose::identity();
         }
-        // Rotate about the CT x axis through the CT origin's knee-centre: negligible lever.
-        crate::geom::rotation_deg(Vector3::x(), deg)
+        let c = Vector3::from(self.flexion_centre_ct_mm);
+        let axis = Vector3::from(self.flexion_axis_ct);
+        let to = Pose::from_parts(Translation3::from(c), UnitQuaternion::identity());
+        to * crate::geom::rotation_deg(axis, deg) * to.inverse()
     }
 
     /// The robot base relative to the tracker, as the robot's registration reports it.
@@ -585,7 +596,7 @@ impl LegMotion {
         let sway_mm = [sway(0.35), sway(0.35), sway(0.25)];
         let sway_rad = [sway(0.0025), sway(0.0025), sway(0.0015)];
         let flexion_wobble_deg = (rng.random_range(0.05..0.15), rng.random_range(5.0..9.0));
-        // Reposition the leg during a third of the pauses (never during a cut).
+        // Reposition the leg during ~40 % of the pauses (never during a cut).
         let mut repositions = Vec::new();
         for s in segments.iter().filter(|s| s.motion == Motion::Pause) {
             if rng.random_range(0.0..1.0) < 0.4 {

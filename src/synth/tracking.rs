@@ -295,7 +295,7 @@ pub fn write_ndi_csv(
                     for (mi, m) in tool.markers_mm.iter().enumerate() {
                         // With too few markers, the first two are still seen.
                         if d.state == LossState::TooFewMarkers && mi < 2 {
-                            let p = pose * Point3::from(Vector3::from(*m));
+                            let p = measured * Point3::from(Vector3::from(*m));
                             let _ = write!(out, ",OK,{:.2},{:.2},{:.2}", p.x, p.y, p.z);
                         } else {
                             let _ = write!(
@@ -311,7 +311,7 @@ pub fn write_ndi_csv(
                     let mut sq = 0.0;
                     let mut markers = String::new();
                     for m in &tool.markers_mm {
-                        let p = pose * Point3::from(Vector3::from(*m));
+                        let p = measured * Point3::from(Vector3::from(*m));
                         let e = if marker_noise > 0.0 {
                             Vector3::new(
                                 unit.sample(&mut rng),

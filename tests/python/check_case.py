@@ -596,10 +596,9 @@ def check_robot(rep: Report, case: Case) -> None:
     t_js = topics.get("joint_states", "/joint_states")
     t_pose = topics.get("tcp_pose", "/tcp_pose")
     store = get_typestore(Stores.ROS2_HUMBLE)
-    js = {"stamp": [], "pos": [], "raw": []}
-    ps = {"stamp": [], "pos": [], "quat": [], "raw": []}
-    names_seen = set()
-    frames_seen = set()
+    # Per topic: (log_time, decoded by mcap_ros2, decoded by rosbags) of every message.
+    got: dict[str, list] = {t_js: [], t_pose: []}
+    rb_types = {t_js: "sensor_msgs/msg/JointState", t_pose: "geometry_msgs/msg/PoseStamped"}
     with open(mp, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         hdr = reader.get_header()
@@ -615,58 +614,70 @@ def check_robot(rep: Report, case: Case) -> None:
         rep.equal(f"{mp.name} topics", sorted(chans), sorted([t_js, t_pose]))
         for c in chans.values():
             rep.equal(f"{mp.name} channel {c.topic} message_encoding", c.message_encoding, "cdr")
-        want_schema = {t_js: "sensor_msgs/msg/JointState", t_pose: "geometry_msgs/msg/PoseStamped"}
         for t, c in chans.items():
-            if t in want_schema:
-                rep.equal(f"{mp.name} channel {t} schema", summ.schemas[c.schema_id].name, want_schema[t])
+            if t in rb_types:
+                rep.equal(f"{mp.name} channel {t} schema", summ.schemas[c.schema_id].name, rb_types[t])
         counts = {t: 0 for t in chans}
-        mismatch = []
-        for schema, channel, message, dec in reader.iter_decoded_messages():
+        # File order (no log-time merge heap); each topic is sorted by log_time below.
+        for schema, channel, message, dec in reader.iter_decoded_messages(log_time_order=False):
             counts[channel.topic] += 1
-            raw = message.data
-            if channel.topic == t_js:
-                rb = store.deserialize_cdr(raw, "sensor_msgs/msg/JointState")
-                st = dec.header.stamp
-                js["stamp"].append(st.sec * 10**9 + st.nanosec)
-                js["pos"].append(dec.position)
-                names_seen.add(tuple(dec.name))
-                frames_seen.add(dec.header.frame_id)
-                if len(mismatch) < 10 and not (
-                    rb.header.stamp.sec == st.sec and rb.header.stamp.nanosec == st.nanosec
-                    and rb.header.frame_id == dec.header.frame_id and list(rb.name) == list(dec.name)
-                    and np.array_equal(rb.position, dec.position) and np.array_equal(rb.velocity, dec.velocity)
-                    and np.array_equal(rb.effort, dec.effort)
-                ):
-                    mismatch.append((channel.topic, counts[channel.topic] - 1, dec, rb))
-            elif channel.topic == t_pose:
-                rb = store.deserialize_cdr(raw, "geometry_msgs/msg/PoseStamped")
-                st = dec.header.stamp
-                p, q = dec.pose.position, dec.pose.orientation
-                ps["stamp"].append(st.sec * 10**9 + st.nanosec)
-                ps["pos"].append((p.x, p.y, p.z))
-                ps["quat"].append((q.x, q.y, q.z, q.w))
-                frames_seen.add(dec.header.frame_id)
-                rp, rq = rb.pose.position, rb.pose.orientation
-                if len(mismatch) < 10 and not (
-                    rb.header.stamp.sec == st.sec and rb.header.stamp.nanosec == st.nanosec
-                    and rb.header.frame_id == dec.header.frame_id
-                    and (rp.x, rp.y, rp.z, rq.x, rq.y, rq.z, rq.w) == (p.x, p.y, p.z, q.x, q.y, q.z, q.w)
-                ):
-                    mismatch.append((channel.topic, counts[channel.topic] - 1, dec, rb))
-        for topic, i, a, b in mismatch:
-            rep.fail(f"{mp.name} {topic} message {i}: mcap_ros2 and rosbags decode differently:\n  mcap_ros2: {a}\n  rosbags:   {b}")
-        if not mismatch:
-            rep.ok()
+            if channel.topic in got:
+                rb = store.deserialize_cdr(message.data, rb_types[channel.topic])
+                got[channel.topic].append((message.log_time, dec, rb))
         stats = summ.statistics
         if stats is not None:
-            got = {chans_t: stats.channel_message_counts.get(c.id) for chans_t, c in chans.items()}
-            rep.equal(f"{mp.name} statistics channel_message_counts vs messages read", got, counts)
+            want_counts = {t: stats.channel_message_counts.get(c.id) for t, c in chans.items()}
+            rep.equal(f"{mp.name} statistics channel_message_counts vs messages read", want_counts, counts)
+    for t in got:
+        lt = [m[0] for m in got[t]]
+        rep.check(all(b >= a for a, b in zip(lt, lt[1:])), f"{mp.name} {t}: messages not in log_time order in the file")
+        got[t].sort(key=lambda m: m[0])
+
+    def stamp(h) -> int:
+        return h.stamp.sec * 10**9 + h.stamp.nanosec
+
+    # Two independent CDR decoders must agree on every field of every message.
+    js = got[t_js]
+    if js:
+        a_names = {tuple(d.name) for _, d, _ in js}
+        b_names = {tuple(r.name) for _, _, r in js}
+        rep.equal(f"{mp.name} {t_js} joint names, rosbags vs mcap_ros2", b_names, a_names)
+        rep.equal(f"{mp.name} {t_js} joint-name sets", len(a_names), 1)
+        rep.equal(f"{mp.name} {t_js} joint count vs case.toml robot.joints", len(next(iter(a_names))), nj)
+        for field in ("position", "velocity", "effort"):
+            try:
+                a = np.array([getattr(d, field) for _, d, _ in js], dtype=np.float64)
+                b = np.array([getattr(r, field) for _, _, r in js], dtype=np.float64)
+            except ValueError as e:  # ragged
+                rep.fail(f"{mp.name} {t_js} {field}: arrays of different lengths ({e})")
+                continue
+            rep.check(a.shape == b.shape and np.array_equal(a, b, equal_nan=True), f"{mp.name} {t_js} {field}: rosbags and mcap_ros2 decode differently (max |diff| {np.max(np.abs(a - b)) if a.shape == b.shape else 'shape ' + str((a.shape, b.shape))})")
+        a_st = np.array([stamp(d.header) for _, d, _ in js], dtype=np.int64)
+        b_st = np.array([stamp(r.header) for _, _, r in js], dtype=np.int64)
+        rep.check(np.array_equal(a_st, b_st), f"{mp.name} {t_js} header.stamp: rosbags and mcap_ros2 decode differently")
+        rep.equal(f"{mp.name} {t_js} header.frame_id, rosbags vs mcap_ros2", {r.header.frame_id for _, _, r in js}, {d.header.frame_id for _, d, _ in js})
+    ps = got[t_pose]
+    if ps:
+        def pose_arr(objs):
+            return np.array([(o.pose.position.x, o.pose.position.y, o.pose.position.z, o.pose.orientation.x, o.pose.orientation.y, o.pose.orientation.z, o.pose.orientation.w) for o in objs], dtype=np.float64)
+        a = pose_arr(d for _, d, _ in ps)
+        b = pose_arr(r for _, _, r in ps)
+        rep.check(np.array_equal(a, b), f"{mp.name} {t_pose} pose: rosbags and mcap_ros2 decode differently (max |diff| {np.max(np.abs(a - b))})")
+        a_st = np.array([stamp(d.header) for _, d, _ in ps], dtype=np.int64)
+        b_st = np.array([stamp(r.header) for _, _, r in ps], dtype=np.int64)
+        rep.check(np.array_equal(a_st, b_st), f"{mp.name} {t_pose} header.stamp: rosbags and mcap_ros2 decode differently")
+        rep.equal(f"{mp.name} {t_pose} header.frame_id, rosbags vs mcap_ros2", {r.header.frame_id for _, _, r in ps}, {d.header.frame_id for _, d, _ in ps})
+    frames = {d.header.frame_id for _, d, _ in js} | {d.header.frame_id for _, d, _ in ps}
+    rep.check(len(frames) == 1, f"{mp.name}: header.frame_id varies: {sorted(frames)}")
+
+    js = {"stamp": [stamp(d.header) for _, d, _ in got[t_js]], "pos": [d.position for _, d, _ in got[t_js]]}
+    ps = {
+        "stamp": [stamp(d.header) for _, d, _ in got[t_pose]],
+        "pos": [(d.pose.position.x, d.pose.position.y, d.pose.position.z) for _, d, _ in got[t_pose]],
+        "quat": [(d.pose.orientation.x, d.pose.orientation.y, d.pose.orientation.z, d.pose.orientation.w) for _, d, _ in got[t_pose]],
+    }
     for t in (t_js, t_pose):
         rep.equal(f"{mp.name} {t} message count vs {csv_path.name} data rows", counts.get(t), n_rows)
-    rep.equal(f"{mp.name} {t_js} joint-name sets", len(names_seen), 1)
-    if names_seen:
-        rep.equal(f"{mp.name} {t_js} joint count vs case.toml robot.joints", len(next(iter(names_seen))), nj)
-    rep.check(len(frames_seen) == 1, f"{mp.name}: header.frame_id varies: {sorted(frames_seen)}")
     half_ulp = 0 if decimals >= 9 else 10 ** (9 - decimals) // 2
     if counts.get(t_js) == n_rows and n_rows:
         pos = np.array(js["pos"], dtype=np.float64)
