@@ -95,7 +95,7 @@ class Report:
         return self.check(
             False,
             f"{what}: {int(bad.sum())} of {g.size} values off by more than {tol:g}{unit}; "
-            f"worst at index {tuple(int(i) for i in idx)}: got {g[idx]!r}, expected {w[idx]!r} "
+            f"worst at index {tuple(int(i) for i in idx)}: got {float(g[idx])!r}, expected {float(w[idx])!r} "
             f"(|diff| = {d[idx]:.3g}{unit})",
         )
 
@@ -196,6 +196,8 @@ def schema_self_test(rep: Report, v: dict) -> None:
     if ce is not None:
         good = [
             cut,
+            {k: x for k, x in cut.items() if k not in ("plane", "depth_mm")} | {"command": "MOVE"},
+            {k: x for k, x in cut.items() if k != "depth_mm"} | {"command": "MOVE", "purpose": "retract"},
             {**base, "type": "some_future_event", "anything": [1, 2]},
             {**base, "type": "sync", "source": "tracker", "frame": 12},
             {**base, "type": "sync", "source": "robot", "signal": "digital_out_0", "value": 1},
@@ -203,6 +205,8 @@ def schema_self_test(rep: Report, v: dict) -> None:
         ]
         bad = {
             "CUT without depth_mm": {k: x for k, x in cut.items() if k != "depth_mm"},
+            "CUT without plane": {k: x for k, x in cut.items() if k != "plane"},
+            "ALIGN without plane": {k: x for k, x in cut.items() if k not in ("plane", "depth_mm")} | {"command": "ALIGN"},
             "unknown command verb": {**cut, "command": "SPIN"},
             "depth_mm on MOVE": {**cut, "command": "MOVE"},
             "purpose on CUT": {**cut, "purpose": "retract"},
@@ -259,9 +263,56 @@ def schema_self_test(rep: Report, v: dict) -> None:
         rep.check(cs.is_valid(mod(["files", "plan"], "./a/..b/plan.json")), "case schema rejects './a/..b/plan.json'")
 
 
+def mutations_must_fail(rep: Report, validator, doc, what: str, mutations: dict) -> None:
+    """Each mutation of a (valid) document must be rejected by its schema."""
+    if not validator.is_valid(doc):
+        return  # reported by validate_doc already
+    for why, fn in mutations.items():
+        d = json.loads(json.dumps(doc))
+        fn(d)
+        rep.check(not validator.is_valid(d), f"{what} schema accepts an invalid document ({why})")
+
+
 def check_schemas(rep: Report, case: Case, schema_dir: Path) -> None:
     v = load_schemas(rep, schema_dir)
     schema_self_test(rep, v)
+    docs = {}
+    for key in ("plan", "registration"):
+        p = case.path(key)
+        if p is not None and p.exists():
+            docs[key] = json.loads(p.read_text())
+    if case.path("rgbd") is not None and (case.path("rgbd") / "intrinsics.json").exists():
+        docs["intrinsics"] = json.loads((case.path("rgbd") / "intrinsics.json").read_text())
+    if "plan" in docs and "plan" in v:
+        mutations_must_fail(rep, v["plan"], docs["plan"], "plan", {
+            "five planes": lambda d: d["planes"].pop(),
+            "duplicate plane id": lambda d: d["planes"][1].update(id=d["planes"][0]["id"]),
+            "tibial plane on the femur": lambda d: [q.update(bone="femur") for q in d["planes"] if q["id"] == "tibial"],
+            "unknown plane key": lambda d: d["planes"][0].update(colour="red"),
+            "normal of 2": lambda d: d["planes"][0].update(normal=[1.0, 0.0]),
+            "frame RAS": lambda d: d.update(frame="CT_RAS_mm"),
+            "landmark without bone": lambda d: next(iter(d["landmarks"].values())).pop("bone"),
+            "top-level extra key": lambda d: d.update(surgeon="x"),
+        })
+    if "registration" in docs and "registration" in v:
+        mutations_must_fail(rep, v["registration"], docs["registration"], "registration", {
+            "3×4 matrix": lambda d: d["femur_marker_from_ct"]["matrix"].pop(),
+            "row of 3": lambda d: d["tibia_marker_from_ct"]["matrix"][0].pop(),
+            "string entry": lambda d: d["blade_from_ee_marker"]["matrix"][0].__setitem__(0, "1"),
+            "missing rms_mm": lambda d: d["robot_base_from_tracker"].pop("rms_mm"),
+            "missing femur registration": lambda d: d.pop("femur_marker_from_ct"),
+            "unknown transform": lambda d: d.update(patella_from_ct=d["femur_marker_from_ct"]),
+            "null ct_from_mr": lambda d: d.update(ct_from_mr=None),
+        })
+    if "intrinsics" in docs and "intrinsics" in v:
+        mutations_must_fail(rep, v["intrinsics"], docs["intrinsics"], "intrinsics", {
+            "four coeffs": lambda d: d["color"]["coeffs"].pop(),
+            "unknown distortion model": lambda d: d["depth"].update(model="fisheye9"),
+            "float width": lambda d: d["color"].update(width=160.5),
+            "zero depth_scale": lambda d: d.update(depth_scale=0),
+            "missing device": lambda d: d.pop("device"),
+            "extra stream key": lambda d: d["color"].update(fps=30),
+        })
     if "case" in v:
         validate_doc(rep, v["case"], case.manifest, "case.toml")
     for key in ("plan", "registration"):
@@ -338,8 +389,8 @@ def check_console(rep: Report, case: Case) -> None:
         if rep.equal(f"{p.name} command count vs ground_truth/actions.json", len(cmds), len(actions)):
             for c, a in zip(cmds, actions):
                 # The console rounds depth_mm to 0.001 mm; actions.json keeps the plan's value.
-                got = (c["t_ns"], c["command"], c.get("plane"), c["bone"], c["target_mm"], c.get("depth_mm") is None)
-                want = (a["t_ns"], a["command"], a["plane"], a["bone"], a["target_mm"], a["depth_mm"] is None)
+                got = (c["t_ns"], c["command"], c.get("plane"), c["bone"], c["target_mm"], "has depth_mm" if "depth_mm" in c else "no depth_mm")
+                want = (a["t_ns"], a["command"], a["plane"], a["bone"], a["target_mm"], "has depth_mm" if a["depth_mm"] is not None else "no depth_mm")
                 if rep.equal(f"{p.name} seq {c['seq']} command vs actions.json", got, want) and a["depth_mm"] is not None:
                     rep.close(f"{p.name} seq {c['seq']} depth_mm vs actions.json", c["depth_mm"], a["depth_mm"], 0.0005 + 1e-9, " mm")
     # Robot syncs = truth.robot_syncs.
@@ -358,7 +409,7 @@ def check_console(rep: Report, case: Case) -> None:
     used = {e["plane"] for e in events if e.get("type") == "command" and "plane" in e}
     rep.check(used <= ids, f"{p.name}: commands name planes not in plan.json: {sorted(used - ids)}")
     for e in events:
-        if e.get("type") == "command" and e.get("command") == "CUT" and e.get("plane") in ids:
+        if e.get("type") == "command" and e.get("command") == "CUT" and e.get("plane") in ids and "depth_mm" in e:
             q = next(q for q in plan["planes"] if q["id"] == e["plane"])
             rep.close(f"{p.name} seq {e['seq']} CUT depth_mm vs plan {q['id']}.cut_depth_mm", e["depth_mm"], q["cut_depth_mm"], 0.0005 + 1e-9, " mm")
 
@@ -390,6 +441,8 @@ def check_plan_registration(rep: Report, case: Case) -> None:
         rep.close(f"registration.json {key} vs truth", reg[key]["matrix"], w[key], 1e-9, " mm")
     if "ct_from_mr" in reg:
         rep.close("registration.json ct_from_mr vs truth.ct_from_mr", reg["ct_from_mr"]["matrix"], tr["ct_from_mr"], 1e-9, " mm")
+    if "camera_from_tracker" in reg:
+        rep.close("registration.json camera_from_tracker vs truth.camera_from_tracker", reg["camera_from_tracker"]["matrix"], tr["camera_from_tracker"], 1e-9, " mm")
     # robot_base_from_tracker = base_from_room · room_from_tracker.
     base_from_tracker = np.linalg.inv(mat(w["room_from_base"])) @ np.linalg.inv(mat(w["tracker_from_room"]))
     rep.close("registration.json robot_base_from_tracker vs truth world", reg["robot_base_from_tracker"]["matrix"], base_from_tracker, 1e-6, " mm")
@@ -412,12 +465,15 @@ def read_dicom_series(rep: Report, case: Case):
     if not rep.check(len(files) > 0, f"{d}: no files"):
         return None
     dss = []
+    unreadable = 0
     for f in files:
         try:
             dss.append(pydicom.dcmread(f))
-            rep.ok()
         except Exception as e:
+            unreadable += 1
             rep.fail(f"{f.relative_to(case.root)} does not open as DICOM: {e}")
+    if unreadable == 0:
+        rep.ok()
     if not dss:
         return None
     uids = {str(ds.SeriesInstanceUID) for ds in dss}
@@ -473,10 +529,15 @@ def read_dicom_series(rep: Report, case: Case):
     # Pixels: raw 12-bit values, then HU.
     vol = np.empty((nc, nr, n), dtype=np.float64)
     bad_bits = []
+    from pydicom.uid import ExplicitVRLittleEndian, ImplicitVRLittleEndian
+
+    native_le = (ExplicitVRLittleEndian, ImplicitVRLittleEndian)
     for k, ds in enumerate(dss):
-        raw = np.frombuffer(ds.PixelData, dtype="<u2", count=nr * nc)
-        if raw.max(initial=0) >= 1 << 12:
-            bad_bits.append((k, int(raw.max())))
+        if ds.file_meta.TransferSyntaxUID in native_le:
+            # The stored words themselves (pixel_array may mask bits above BitsStored).
+            raw = np.frombuffer(ds.PixelData, dtype="<u2", count=nr * nc)
+            if raw.max(initial=0) >= 1 << 12:
+                bad_bits.append((k, int(raw.max())))
         pa = ds.pixel_array
         if pa.shape != (nr, nc):
             rep.fail(f"slice {k}: pixel_array shape {pa.shape}, expected {(nr, nc)}")
@@ -567,10 +628,88 @@ def rotvec_to_quat(rv: np.ndarray) -> np.ndarray:
     return np.column_stack([rv * s[:, None], np.cos(half)])
 
 
-def check_robot(rep: Report, case: Case) -> None:
+JOINT_STATE = "sensor_msgs/msg/JointState"
+POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+
+
+def extract_fields(type_name: str, msgs: list) -> dict:
+    """Decoded messages [(log_time, msg)] of one topic → plain arrays, sorted by log_time.
+
+    Works on mcap_ros2's and on rosbags' message objects alike (same field names)."""
+    msgs = sorted(msgs, key=lambda m: m[0])
+    out = {
+        "log_time": np.array([t for t, _ in msgs], dtype=np.int64),
+        "stamp": np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for _, m in msgs], dtype=np.int64),
+        "frame_id": sorted({m.header.frame_id for _, m in msgs}),
+    }
+    if type_name == JOINT_STATE:
+        out["name"] = sorted({tuple(m.name) for _, m in msgs})
+        for field in ("position", "velocity", "effort"):
+            seqs = [getattr(m, field) for _, m in msgs]
+            lens = {len(s) for s in seqs}
+            out[field] = np.array([list(s) for s in seqs], dtype=np.float64) if len(lens) <= 1 else f"ragged lengths {sorted(lens)}"
+    elif type_name == POSE_STAMPED:
+        out["pose"] = np.array(
+            [(p.x, p.y, p.z, q.x, q.y, q.z, q.w) for p, q in ((m.pose.position, m.pose.orientation) for _, m in msgs)],
+            dtype=np.float64,
+        ).reshape(-1, 7)
+    return out
+
+
+def decode_mcap(mcap_path: str, topic_types: dict, decoder: str) -> dict:
+    """Reads every message of the MCAP and decodes those of `topic_types` with one of two
+    independent CDR decoders: `mcap_ros2` (mcap's DecoderFactory, from the file's own
+    ros2msg schemas) or `rosbags` (its bundled ROS 2 Humble type store, raw bytes only).
+
+    Returns {"fields": {topic: extract_fields(...)}, "counts": {topic: n}, "in_order":
+    {topic: bool}}. Runs in a worker process so the two decoders and the other sections
+    share the cores."""
     from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
-    from rosbags.typesys import Stores, get_typestore
+
+    msgs: dict[str, list] = {t: [] for t in topic_types}
+    counts: dict[str, int] = {}
+    with open(mcap_path, "rb") as f:
+        if decoder == "mcap_ros2":
+            from mcap_ros2.decoder import DecoderFactory
+
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            # File order (no log-time merge heap); extract_fields sorts by log_time.
+            for _, channel, message, dec in reader.iter_decoded_messages(log_time_order=False):
+                counts[channel.topic] = counts.get(channel.topic, 0) + 1
+                if channel.topic in msgs:
+                    msgs[channel.topic].append((message.log_time, dec))
+        elif decoder == "rosbags":
+            from rosbags.typesys import Stores, get_typestore
+
+            store = get_typestore(Stores.ROS2_HUMBLE)
+            for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
+                counts[channel.topic] = counts.get(channel.topic, 0) + 1
+                if channel.topic in msgs:
+                    msgs[channel.topic].append((message.log_time, store.deserialize_cdr(message.data, topic_types[channel.topic])))
+        else:
+            raise ValueError(decoder)
+    in_order = {t: all(b[0] >= a[0] for a, b in zip(m, m[1:])) for t, m in msgs.items()}
+    return {"fields": {t: extract_fields(topic_types[t], m) for t, m in msgs.items()}, "counts": counts, "in_order": in_order}
+
+
+def robot_topics(case: Case) -> dict:
+    topics = case.manifest.get("mcap", {})
+    return {topics.get("joint_states", "/joint_states"): JOINT_STATE, topics.get("tcp_pose", "/tcp_pose"): POSE_STAMPED}
+
+
+def compare_fields(rep: Report, what: str, a: dict, b: dict) -> None:
+    for key in a:
+        x, y = a[key], b.get(key)
+        if isinstance(x, np.ndarray) and isinstance(y, np.ndarray):
+            same = x.shape == y.shape and np.array_equal(x, y, equal_nan=True)
+            detail = f"shapes {x.shape} vs {y.shape}" if x.shape != y.shape else f"{int(np.sum(x != y))} values differ"
+        else:
+            same, detail = x == y, f"{x!r} vs {y!r}"
+        rep.check(same, f"{what} {key}: mcap_ros2 and rosbags decode differently ({detail})")
+
+
+def check_robot(rep: Report, case: Case, futures: dict | None = None) -> None:
+    from mcap.reader import make_reader
 
     csv_path = case.path("robot_csv")
     header, data, stamps = read_rtde(csv_path)
@@ -592,108 +731,64 @@ def check_robot(rep: Report, case: Case) -> None:
     mp = case.path("robot_mcap")
     if mp is None:
         return
-    topics = case.manifest.get("mcap", {})
-    t_js = topics.get("joint_states", "/joint_states")
-    t_pose = topics.get("tcp_pose", "/tcp_pose")
-    store = get_typestore(Stores.ROS2_HUMBLE)
-    # Per topic: (log_time, decoded by mcap_ros2, decoded by rosbags) of every message.
-    got: dict[str, list] = {t_js: [], t_pose: []}
-    rb_types = {t_js: "sensor_msgs/msg/JointState", t_pose: "geometry_msgs/msg/PoseStamped"}
+    topic_types = robot_topics(case)
+    t_js, t_pose = list(topic_types)
     with open(mp, "rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        hdr = reader.get_header()
-        rep.equal(f"{mp.name} header profile", hdr.profile, "ros2")
+        reader = make_reader(f)
+        rep.equal(f"{mp.name} header profile", reader.get_header().profile, "ros2")
         summ = reader.get_summary()
-        if not rep.check(summ is not None, f"{mp.name}: no summary section"):
-            return
-        schemas = {s.name: s for s in summ.schemas.values()}
-        rep.equal(f"{mp.name} schema names", sorted(schemas), ["geometry_msgs/msg/PoseStamped", "sensor_msgs/msg/JointState"])
-        for s in schemas.values():
-            rep.equal(f"{mp.name} schema {s.name} encoding", s.encoding, "ros2msg")
-        chans = {c.topic: c for c in summ.channels.values()}
-        rep.equal(f"{mp.name} topics", sorted(chans), sorted([t_js, t_pose]))
-        for c in chans.values():
-            rep.equal(f"{mp.name} channel {c.topic} message_encoding", c.message_encoding, "cdr")
-        for t, c in chans.items():
-            if t in rb_types:
-                rep.equal(f"{mp.name} channel {t} schema", summ.schemas[c.schema_id].name, rb_types[t])
-        counts = {t: 0 for t in chans}
-        # File order (no log-time merge heap); each topic is sorted by log_time below.
-        for schema, channel, message, dec in reader.iter_decoded_messages(log_time_order=False):
-            counts[channel.topic] += 1
-            if channel.topic in got:
-                rb = store.deserialize_cdr(message.data, rb_types[channel.topic])
-                got[channel.topic].append((message.log_time, dec, rb))
-        stats = summ.statistics
-        if stats is not None:
-            want_counts = {t: stats.channel_message_counts.get(c.id) for t, c in chans.items()}
-            rep.equal(f"{mp.name} statistics channel_message_counts vs messages read", want_counts, counts)
-    for t in got:
-        lt = [m[0] for m in got[t]]
-        rep.check(all(b >= a for a, b in zip(lt, lt[1:])), f"{mp.name} {t}: messages not in log_time order in the file")
-        got[t].sort(key=lambda m: m[0])
+    if not rep.check(summ is not None, f"{mp.name}: no summary section"):
+        return
+    schemas = {s.name: s for s in summ.schemas.values()}
+    rep.equal(f"{mp.name} schema names", sorted(schemas), sorted([JOINT_STATE, POSE_STAMPED]))
+    for s in schemas.values():
+        rep.equal(f"{mp.name} schema {s.name} encoding", s.encoding, "ros2msg")
+    chans = {c.topic: c for c in summ.channels.values()}
+    rep.equal(f"{mp.name} topics", sorted(chans), sorted(topic_types))
+    for c in chans.values():
+        rep.equal(f"{mp.name} channel {c.topic} message_encoding", c.message_encoding, "cdr")
+        if c.topic in topic_types:
+            rep.equal(f"{mp.name} channel {c.topic} schema", summ.schemas[c.schema_id].name, topic_types[c.topic])
 
-    def stamp(h) -> int:
-        return h.stamp.sec * 10**9 + h.stamp.nanosec
-
+    results = {}
+    for name in ("mcap_ros2", "rosbags"):
+        fut = (futures or {}).get(name)
+        results[name] = fut.result() if fut is not None else decode_mcap(str(mp), topic_types, name)
+    counts = results["mcap_ros2"]["counts"]
+    if summ.statistics is not None:
+        want_counts = {t: summ.statistics.channel_message_counts.get(c.id) for t, c in chans.items()}
+        rep.equal(f"{mp.name} statistics channel_message_counts vs messages read", want_counts, counts)
+    rep.equal(f"{mp.name} message counts, rosbags pass vs mcap_ros2 pass", results["rosbags"]["counts"], counts)
+    for t, ok in results["mcap_ros2"]["in_order"].items():
+        rep.check(ok, f"{mp.name} {t}: messages not in log_time order in the file")
+    dec = results["mcap_ros2"]["fields"]
     # Two independent CDR decoders must agree on every field of every message.
-    js = got[t_js]
-    if js:
-        a_names = {tuple(d.name) for _, d, _ in js}
-        b_names = {tuple(r.name) for _, _, r in js}
-        rep.equal(f"{mp.name} {t_js} joint names, rosbags vs mcap_ros2", b_names, a_names)
-        rep.equal(f"{mp.name} {t_js} joint-name sets", len(a_names), 1)
-        rep.equal(f"{mp.name} {t_js} joint count vs case.toml robot.joints", len(next(iter(a_names))), nj)
-        for field in ("position", "velocity", "effort"):
-            try:
-                a = np.array([getattr(d, field) for _, d, _ in js], dtype=np.float64)
-                b = np.array([getattr(r, field) for _, _, r in js], dtype=np.float64)
-            except ValueError as e:  # ragged
-                rep.fail(f"{mp.name} {t_js} {field}: arrays of different lengths ({e})")
-                continue
-            rep.check(a.shape == b.shape and np.array_equal(a, b, equal_nan=True), f"{mp.name} {t_js} {field}: rosbags and mcap_ros2 decode differently (max |diff| {np.max(np.abs(a - b)) if a.shape == b.shape else 'shape ' + str((a.shape, b.shape))})")
-        a_st = np.array([stamp(d.header) for _, d, _ in js], dtype=np.int64)
-        b_st = np.array([stamp(r.header) for _, _, r in js], dtype=np.int64)
-        rep.check(np.array_equal(a_st, b_st), f"{mp.name} {t_js} header.stamp: rosbags and mcap_ros2 decode differently")
-        rep.equal(f"{mp.name} {t_js} header.frame_id, rosbags vs mcap_ros2", {r.header.frame_id for _, _, r in js}, {d.header.frame_id for _, d, _ in js})
-    ps = got[t_pose]
-    if ps:
-        def pose_arr(objs):
-            return np.array([(o.pose.position.x, o.pose.position.y, o.pose.position.z, o.pose.orientation.x, o.pose.orientation.y, o.pose.orientation.z, o.pose.orientation.w) for o in objs], dtype=np.float64)
-        a = pose_arr(d for _, d, _ in ps)
-        b = pose_arr(r for _, _, r in ps)
-        rep.check(np.array_equal(a, b), f"{mp.name} {t_pose} pose: rosbags and mcap_ros2 decode differently (max |diff| {np.max(np.abs(a - b))})")
-        a_st = np.array([stamp(d.header) for _, d, _ in ps], dtype=np.int64)
-        b_st = np.array([stamp(r.header) for _, _, r in ps], dtype=np.int64)
-        rep.check(np.array_equal(a_st, b_st), f"{mp.name} {t_pose} header.stamp: rosbags and mcap_ros2 decode differently")
-        rep.equal(f"{mp.name} {t_pose} header.frame_id, rosbags vs mcap_ros2", {r.header.frame_id for _, _, r in ps}, {d.header.frame_id for _, d, _ in ps})
-    frames = {d.header.frame_id for _, d, _ in js} | {d.header.frame_id for _, d, _ in ps}
-    rep.check(len(frames) == 1, f"{mp.name}: header.frame_id varies: {sorted(frames)}")
+    for t in topic_types:
+        compare_fields(rep, f"{mp.name} {t}", dec[t], results["rosbags"]["fields"][t])
 
-    js = {"stamp": [stamp(d.header) for _, d, _ in got[t_js]], "pos": [d.position for _, d, _ in got[t_js]]}
-    ps = {
-        "stamp": [stamp(d.header) for _, d, _ in got[t_pose]],
-        "pos": [(d.pose.position.x, d.pose.position.y, d.pose.position.z) for _, d, _ in got[t_pose]],
-        "quat": [(d.pose.orientation.x, d.pose.orientation.y, d.pose.orientation.z, d.pose.orientation.w) for _, d, _ in got[t_pose]],
-    }
+    js, ps = dec[t_js], dec[t_pose]
+    rep.equal(f"{mp.name} {t_js} joint-name sets", len(js["name"]), 1)
+    if js["name"]:
+        rep.equal(f"{mp.name} {t_js} joint count vs case.toml robot.joints", len(js["name"][0]), nj)
+    frames = set(js["frame_id"]) | set(ps["frame_id"])
+    rep.check(len(frames) == 1, f"{mp.name}: header.frame_id varies: {sorted(frames)}")
     for t in (t_js, t_pose):
         rep.equal(f"{mp.name} {t} message count vs {csv_path.name} data rows", counts.get(t), n_rows)
     half_ulp = 0 if decimals >= 9 else 10 ** (9 - decimals) // 2
-    if counts.get(t_js) == n_rows and n_rows:
-        pos = np.array(js["pos"], dtype=np.float64)
-        rep.close(f"{mp.name} {t_js} position vs {csv_path.name} actual_q_*", pos, data[:, [col[c] for c in qcols]], TOL_JOINT_RAD, " rad")
-        st = np.array(js["stamp"], dtype=np.int64)
-        rep.close(f"{mp.name} {t_js} header.stamp vs {csv_path.name} timestamp", st, csv_ns, half_ulp, " ns")
+    if counts.get(t_js) == n_rows and n_rows and isinstance(js["position"], np.ndarray):
+        rep.close(f"{mp.name} {t_js} position vs {csv_path.name} actual_q_*", js["position"], data[:, [col[c] for c in qcols]], TOL_JOINT_RAD, " rad")
+        rep.close(f"{mp.name} {t_js} header.stamp vs {csv_path.name} timestamp", js["stamp"], csv_ns, half_ulp, " ns")
     if counts.get(t_pose) == n_rows and n_rows:
-        pos = np.array(ps["pos"], dtype=np.float64) * 1000.0
-        rep.close(f"{mp.name} {t_pose} position×1000 vs {csv_path.name} actual_TCP_pose_0..2×1000", pos, data[:, [col[c] for c in tcols[:3]]] * 1000.0, TOL_TCP_MM, " mm")
-        st = np.array(ps["stamp"], dtype=np.int64)
-        rep.close(f"{mp.name} {t_pose} header.stamp vs {csv_path.name} timestamp", st, csv_ns, half_ulp, " ns")
-        quat = np.array(ps["quat"], dtype=np.float64)
+        rep.close(f"{mp.name} {t_pose} position×1000 vs {csv_path.name} actual_TCP_pose_0..2×1000", ps["pose"][:, :3] * 1000.0, data[:, [col[c] for c in tcols[:3]]] * 1000.0, TOL_TCP_MM, " mm")
+        rep.close(f"{mp.name} {t_pose} header.stamp vs {csv_path.name} timestamp", ps["stamp"], csv_ns, half_ulp, " ns")
+        quat = ps["pose"][:, 3:]
         rep.close(f"{mp.name} {t_pose} |orientation|", np.linalg.norm(quat, axis=1), np.ones(n_rows), 1e-9)
         want = rotvec_to_quat(data[:, [col[c] for c in tcols[3:]]])
         sign = np.where(np.sum(quat * want, axis=1) < 0, -1.0, 1.0)
         rep.close(f"{mp.name} {t_pose} orientation vs {csv_path.name} actual_TCP_pose_3..5 (rotation vector, q ≡ −q)", quat * sign[:, None], want, TOL_QUAT)
+    rep.check(bool(np.all(np.diff(js["log_time"]) > 0)), f"{mp.name} {t_js}: log_time not strictly increasing")
+
+
 
 
 # --------------------------------------------------------------------------------------
@@ -832,6 +927,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("case_dir", type=Path, help="case folder (holds case.toml)")
     ap.add_argument("--schemas", type=Path, default=Path(__file__).resolve().parents[2] / "schemas", help="folder of the JSON Schemas (default: the repository's schemas/)")
+    ap.add_argument("--no-parallel", action="store_true", help="decode the MCAP in this process instead of two worker processes")
     args = ap.parse_args(argv)
     root = args.case_dir
     rep = Report()
@@ -846,15 +942,31 @@ def main(argv=None) -> int:
         return 1
     case.need_truth(rep)
     print(f"checking {root} (case_id {case.manifest.get('case_id')!r})", flush=True)
+    # Decoding the MCAP twice (the slowest step) runs in two worker processes while the
+    # other sections run here.
+    pool, futures = None, {}
+    mp = case.path("robot_mcap")
+    if mp is not None and mp.exists() and not args.no_parallel:
+        try:
+            from concurrent.futures import ProcessPoolExecutor
+
+            pool = ProcessPoolExecutor(max_workers=2)
+            for name in ("mcap_ros2", "rosbags"):
+                futures[name] = pool.submit(decode_mcap, str(mp), robot_topics(case), name)
+        except Exception as e:  # no multiprocessing here: decode in-process later
+            print(f"note: no worker processes ({e}); decoding serially", flush=True)
+            pool, futures = None, {}
     run_section(rep, "schemas", check_schemas, case, args.schemas)
     run_section(rep, "console", check_console, case)
     run_section(rep, "plan/reg", check_plan_registration, case)
     run_section(rep, "imaging", check_imaging, case)
-    if case.path("robot_csv") is not None:
-        run_section(rep, "robot", check_robot, case)
     if case.path("rgbd") is not None:
         run_section(rep, "rgbd", check_rgbd, case)
     run_section(rep, "tracking", check_ndi, case)
+    if case.path("robot_csv") is not None:  # last: waits for the worker processes
+        run_section(rep, "robot", check_robot, case, futures)
+    if pool is not None:
+        pool.shutdown(wait=True, cancel_futures=True)
     dt = time.perf_counter() - t0
     print(f"{len(rep.failures)} failure(s) in {dt:.1f} s" if rep.failures else f"all checks passed in {dt:.1f} s")
     print(f"check_case: {rep.passed} passed, {len(rep.failures)} failed")
