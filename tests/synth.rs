@@ -89,6 +89,7 @@ fn robot_tcp_columns_equal_forward_kinematics_of_the_joints() {
         worst_mm = worst_mm.max((fk.translation.vector - logged_t).norm());
         worst_rad = worst_rad.max(fk.rotation.angle_to(&logged_r));
     }
+    eprintln!("TCP columns vs FK(q): worst {worst_mm:.2e} mm, {worst_rad:.2e} rad");
     // The CSV keeps 7 decimals (0.1 µm, 1e-7 rad); a 1 m arm amplifies joint rounding.
     assert!(
         worst_mm < 2e-3,
@@ -159,6 +160,10 @@ fn blade_lies_in_the_planned_plane_during_every_cut() {
     assert!(exact.len() > 100, "{} tracked cut frames", exact.len());
     let worst_mm = exact.iter().map(|d| d.0.abs()).fold(0.0, f64::max);
     let worst_deg = exact.iter().map(|d| d.1).fold(0.0, f64::max);
+    eprintln!(
+        "blade to plane, noise-free: worst {worst_mm:.2e} mm, {worst_deg:.2e}° over {} frames",
+        exact.len()
+    );
     assert!(
         worst_mm < 0.01 && worst_deg < 0.005,
         "noise-free: {worst_mm} mm, {worst_deg}°"
@@ -167,6 +172,10 @@ fn blade_lies_in_the_planned_plane_during_every_cut() {
     let noisy = blade_to_plane(&fixture());
     let rms = (noisy.iter().map(|d| d.0 * d.0).sum::<f64>() / noisy.len() as f64).sqrt();
     let worst = noisy.iter().map(|d| d.0.abs()).fold(0.0, f64::max);
+    eprintln!(
+        "blade to plane, noisy: RMS {rms:.3} mm, worst {worst:.3} mm over {} frames",
+        noisy.len()
+    );
     assert!(rms > 0.02 && rms < 0.6, "noisy RMS {rms} mm");
     assert!(worst < 2.0, "noisy worst {worst} mm");
 }
@@ -219,6 +228,9 @@ fn ndi_end_effector_equals_robot_tcp_after_undoing_the_clocks() {
         worst_deg = worst_deg.max(predicted.rotation.angle_to(&ndi.rotation).to_degrees());
         checked += 1;
     }
+    eprintln!(
+        "NDI vs robot TCP∘calibration: worst {worst_mm:.2e} mm, {worst_deg:.2e}° over {checked} frames"
+    );
     assert!(checked > 1000, "{checked} frames compared");
     // Linear interpolation between 8 ms robot samples of a smooth trajectory, plus printing.
     assert!(worst_mm < 0.05, "NDI vs robot: {worst_mm} mm");

@@ -18,7 +18,7 @@ pub mod tracking;
 
 use std::path::{Path, PathBuf};
 
-use nalgebra::{Point3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Point3, Translation3, UnitQuaternion};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -702,7 +702,7 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
         "note",
         json!({"text": format!("Time-out done. Surgeon {}; patient {} confirmed.", identity.performing_physician, identity.patient_name)}),
     ));
-    for (i, seg) in scenario.segments.iter().enumerate() {
+    for seg in &scenario.segments {
         let t0 = reference_start_ns + seg.t0_ns;
         let t1 = reference_start_ns + seg.t1_ns;
         let plane = seg.plane.map(|p| &planes[p]);
@@ -773,7 +773,6 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
                 json!({"phase": format!("{}_resection", plane.map_or("", |p| p.id.as_str()))}),
             ));
         }
-        let _ = i;
     }
     events.push(Event::new(
         reference_start_ns + duration_ns + NS_PER_S / 2,
@@ -869,7 +868,6 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
         scenario,
     };
     write_json(&gt.join("truth.json"), &truth)?;
-    let _ = Vector3::<f64>::zeros();
     Ok(SynthReport {
         case_dir: dir.to_path_buf(),
         case_id,

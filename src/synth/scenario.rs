@@ -535,7 +535,6 @@ impl World {
                 ),
             )),
         );
-        let _ = room_from_ct_tibia.translation;
         World {
             tracker_from_room,
             camera_from_room,
@@ -583,8 +582,6 @@ impl World {
 
 impl LegMotion {
     fn random(world: &World, segments: &[Segment], rng: &mut ChaCha8Rng) -> LegMotion {
-        let knee = world.room_from_ct_femur.translation.vector; // close enough as a pivot
-        let _ = knee;
         let pivot = world.room_from_ct_femur * Point3::origin();
         let mut sway = |amp: f64| {
             (
