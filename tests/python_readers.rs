@@ -4,23 +4,10 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 use common::*;
-
-fn python() -> PathBuf {
-    if let Some(p) = std::env::var_os("ARTHROCUT_PYTHON") {
-        return PathBuf::from(p);
-    }
-    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
-    assert!(
-        venv.exists(),
-        "the Python readers are not installed: run `bash tests/run.sh` (README's test command), \
-         or set ARTHROCUT_PYTHON to a Python with tests/python/requirements.txt"
-    );
-    venv
-}
 
 fn check(case: &Path) {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));

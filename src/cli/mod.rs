@@ -9,6 +9,7 @@ use anyhow::Context as _;
 use clap::{Parser, Subcommand};
 
 use crate::ingest::case::CaseManifest;
+use crate::ingest::case_streams::{Case, read_streams};
 use crate::synth::{self, Profile, SynthOptions, SynthReport};
 
 /// Seed of the embedded default case that `demo` generates.
@@ -43,6 +44,22 @@ pub enum Command {
         /// Replace the output folder if it exists.
         #[arg(long)]
         force: bool,
+    },
+    /// Read and check every stream of a case; print per-stream statistics.
+    Inspect {
+        /// Case folder.
+        case: PathBuf,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Measure reader throughput on a case (use a `bench` profile case).
+    Bench {
+        /// Case folder.
+        case: PathBuf,
+        /// Repetitions per reader (the best run is reported).
+        #[arg(long, default_value_t = 3)]
+        repeat: usize,
     },
     /// Run the pipeline on the embedded default case and summarize it.
     Demo {
@@ -89,6 +106,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Demo { dir } => demo(dir),
+        Command::Inspect { case, json } => inspect(&case, json),
+        Command::Bench { case, repeat } => bench(&case, repeat),
     }
 }
 
@@ -124,6 +143,111 @@ fn demo(dir: PathBuf) -> anyhow::Result<()> {
         "\nNext stages (align, tokenize, export) arrive with their issues; the case is at {}",
         case.display()
     );
+    Ok(())
+}
+
+fn inspect(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
+    let case = Case::open(dir)?;
+    let streams = read_streams(&case)?;
+    let stats = streams.stats();
+    if json {
+        let v = serde_json::json!({
+            "case_id": case.manifest.case_id,
+            "knee_side": case.manifest.knee_side,
+            "tracking_format": streams.tracking_format,
+            "streams": stats,
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    println!(
+        "case {} ({:?} knee) at {}",
+        case.manifest.case_id,
+        case.manifest.knee_side,
+        dir.display()
+    );
+    println!(
+        "{:<32} {:>8} {:>9} {:>9} {:>11} {:>5} {:>5}  statuses / notes",
+        "stream", "samples", "span s", "rate Hz", "jitter p95", "gaps", "dup/back"
+    );
+    for s in &stats {
+        let jitter = s
+            .jitter_p95_ns
+            .map_or("-".to_string(), |j| format!("{:.3} ms", j as f64 * 1e-6));
+        let rate = s
+            .median_rate_hz
+            .map_or("-".to_string(), |r| format!("{r:.3}"));
+        let statuses: Vec<String> = s
+            .status_counts
+            .iter()
+            .map(|(k, v)| format!("{k}={v}"))
+            .collect();
+        println!(
+            "{:<32} {:>8} {:>9.3} {:>9} {:>11} {:>5} {:>2}/{:<2}  {}",
+            s.name,
+            s.samples,
+            s.span_s,
+            rate,
+            jitter,
+            s.gaps.len(),
+            s.duplicate_timestamps,
+            s.backwards_timestamps,
+            statuses
+                .into_iter()
+                .chain(s.notes.iter().cloned())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+    Ok(())
+}
+
+fn bench(dir: &std::path::Path, repeat: usize) -> anyhow::Result<()> {
+    use crate::ingest::stream::StreamReader as _;
+    let case = Case::open(dir)?;
+    let m = &case.manifest;
+    let measure = |label: &str,
+                   path: &std::path::Path,
+                   f: &dyn Fn() -> crate::Result<usize>|
+     -> anyhow::Result<()> {
+        let bytes = std::fs::metadata(path)
+            .with_context(|| path.display().to_string())?
+            .len() as f64;
+        let mut best = f64::INFINITY;
+        let mut rows = 0;
+        for _ in 0..repeat.max(1) {
+            let t = Instant::now();
+            rows = f()?;
+            best = best.min(t.elapsed().as_secs_f64());
+        }
+        println!(
+            "{label:<28} {:>8.1} MB in {:>7.3} s = {:>7.0} MB/s ({rows} rows)",
+            bytes / 1e6,
+            best,
+            bytes / 1e6 / best
+        );
+        Ok(())
+    };
+    let ndi = case.path(&m.files.tracking);
+    let reader = crate::ingest::ndi::NdiCsvReader::default();
+    measure("NDI Track CSV (1 thread)", &ndi, &|| {
+        Ok(crate::ingest::ndi::read_ndi_csv(&ndi, &reader)?
+            .tools
+            .first()
+            .map_or(0, |t| t.len()))
+    })?;
+    if let Some(rel) = &m.files.robot_csv {
+        let p = case.path(rel);
+        let r = crate::ingest::rtde::RtdeCsvReader::ur_rtde();
+        measure("RTDE CSV (1 thread)", &p, &|| {
+            Ok(r.read_sequential(&p)?.len())
+        })?;
+        let threads = rayon::current_num_threads();
+        measure(&format!("RTDE CSV ({threads} threads)"), &p, &|| {
+            Ok(r.read_parallel(&p, threads)?.len())
+        })?;
+        let _ = r.read(&p)?;
+    }
     Ok(())
 }
 

@@ -116,8 +116,12 @@ pub struct RobotInfo {
 pub struct McapTopics {
     /// `sensor_msgs/msg/JointState` topic.
     pub joint_states: String,
-    /// `geometry_msgs/msg/PoseStamped` topic of the TCP.
+    /// TCP pose topic: `geometry_msgs/msg/PoseStamped`, `TransformStamped`,
+    /// `tf2_msgs/msg/TFMessage` or Foxglove `foxglove.PoseInFrame`.
     pub tcp_pose: String,
+    /// `child_frame_id` of the TCP on a TF topic (e.g. `tool0`); not needed for pose topics.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tcp_frame: Option<String>,
 }
 
 impl CaseManifest {

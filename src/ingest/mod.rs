@@ -1,5 +1,16 @@
 //! Ingest: reads every modality of a case folder into typed values in each device's own
-//! clock. This issue provides the case contract ([`case`]); the per-format readers
-//! (DICOM, NIfTI, NDI, RTDE, MCAP, RGB-D, console) arrive with the ingest issues.
+//! clock: the case contract ([`case`]), one module per stream format behind
+//! [`stream::StreamReader`], and [`case_streams`] which resolves a case and reads them all.
+//! The imaging readers (DICOM, NIfTI) arrive with their issue.
 
 pub mod case;
+pub mod case_streams;
+pub mod console;
+pub mod mcap_robot;
+pub mod ndi;
+pub mod plus;
+pub mod rgbd;
+pub mod rtde;
+pub mod stats;
+pub mod stream;
+pub mod tracking_csv;

@@ -583,6 +583,7 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
         mcap: Some(McapTopics {
             joint_states: "/joint_states".into(),
             tcp_pose: "/tcp_pose".into(),
+            tcp_frame: None,
         }),
     };
     let p = dir.join("case.toml");

@@ -201,3 +201,17 @@ pub fn tree(root: &Path) -> Vec<PathBuf> {
     v.sort();
     v
 }
+
+/// The Python with `tests/python/requirements.txt` (`ARTHROCUT_PYTHON`, else `.venv`).
+pub fn python() -> PathBuf {
+    if let Some(p) = std::env::var_os("ARTHROCUT_PYTHON") {
+        return PathBuf::from(p);
+    }
+    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
+    assert!(
+        venv.exists(),
+        "the Python readers are not installed: run `bash tests/run.sh` (README's test command), \
+         or set ARTHROCUT_PYTHON to a Python with tests/python/requirements.txt"
+    );
+    venv
+}

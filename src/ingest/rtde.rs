@@ -1,0 +1,2149 @@
+//! Robot controller CSV logs → [`RobotStream`]: the UR RTDE recorder CSV
+//! ([`ColumnMap::ur_rtde`]), libfranka's `logToCSV` ([`ColumnMap::libfranka`]) and any other
+//! vendor's log described by a [`ColumnMap`] (deserialisable from TOML).
+//!
+//! The reader streams the file through one reused, fixed-size buffer: `memchr` finds line ends
+//! and delimiters, numbers are parsed in place from the byte slices (a fused digit loop for the
+//! common `-1.2345678` shape, `fast_float2` for everything else), columns the map does not
+//! need are skipped without being parsed, and nothing is allocated per cell. Timestamps are
+//! parsed as integer + fraction into exact `i64` nanoseconds, never through `f64`.
+//! [`RtdeCsvReader::read_parallel`] splits the file into byte ranges at line boundaries and
+//! parses them on the rayon pool.
+
+use std::fs::File;
+use std::io::{Read, Seek, SeekFrom};
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, IoContext, Result};
+use crate::ingest::stream::{RobotStream, StreamReader, TimeSource};
+
+/// Size of the reused read buffer; a single line longer than this is an error.
+pub const CSV_BUFFER_BYTES: usize = 1 << 20;
+
+/// Files at least this large are parsed in parallel by [`StreamReader::read`] when the rayon
+/// pool has more than one thread.
+pub const PARALLEL_THRESHOLD_BYTES: u64 = 32 << 20;
+
+/// The cell separator of a CSV log: one ASCII byte other than a line end or a digit.
+///
+/// In TOML it is a one-character string: `" "`, `","`, `";"` or `"\t"`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub struct Delimiter(u8);
+
+impl Delimiter {
+    /// A space (UR RTDE recorder).
+    pub const SPACE: Delimiter = Delimiter(b' ');
+    /// A comma (libfranka, most CSV writers).
+    pub const COMMA: Delimiter = Delimiter(b',');
+
+    /// The delimiter `b`, if usable: ASCII, not a line end, digit, sign, `.`, `e` or `E`.
+    pub fn new(b: u8) -> Option<Self> {
+        let bad = !b.is_ascii()
+            || b == b'\n'
+            || b == b'\r'
+            || b.is_ascii_digit()
+            || matches!(b, b'-' | b'+' | b'.' | b'e' | b'E' | b'"');
+        (!bad).then_some(Delimiter(b))
+    }
+
+    /// The byte.
+    pub fn byte(self) -> u8 {
+        self.0
+    }
+}
+
+impl TryFrom<String> for Delimiter {
+    type Error = String;
+    fn try_from(s: String) -> std::result::Result<Self, String> {
+        match s.as_bytes() {
+            [b] => Delimiter::new(*b).ok_or_else(|| format!("{s:?} cannot be a CSV delimiter")),
+            _ => Err(format!("a CSV delimiter is one ASCII character, got {s:?}")),
+        }
+    }
+}
+
+impl From<Delimiter> for String {
+    fn from(d: Delimiter) -> String {
+        char::from(d.0).to_string()
+    }
+}
+
+/// Unit of a timestamp column: the text is a plain decimal number in this unit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TimeUnit {
+    /// Seconds (UR RTDE `timestamp`).
+    S,
+    /// Milliseconds (libfranka `time`).
+    Ms,
+    /// Microseconds.
+    Us,
+    /// Nanoseconds.
+    Ns,
+}
+
+impl TimeUnit {
+    /// Decimal digits of a nanosecond count per unit (s → 9, ms → 6, µs → 3, ns → 0).
+    fn ns_digits(self) -> u32 {
+        match self {
+            TimeUnit::S => 9,
+            TimeUnit::Ms => 6,
+            TimeUnit::Us => 3,
+            TimeUnit::Ns => 0,
+        }
+    }
+}
+
+/// Unit of TCP positions in a CSV log.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LengthUnit {
+    /// Metres (UR, libfranka, ROS).
+    M,
+    /// Millimetres.
+    Mm,
+}
+
+impl LengthUnit {
+    fn to_mm(self) -> f64 {
+        match self {
+            LengthUnit::M => 1000.0,
+            LengthUnit::Mm => 1.0,
+        }
+    }
+}
+
+/// Names of a group of columns: a pattern in which `{i}` stands for the 0-based index
+/// (`"actual_q_{i}"`, `"state.q[{i}]"`), or an explicit list of header names.
+///
+/// In TOML: `q = "actual_q_{i}"` or `q = ["j1", "j2", "j3"]`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum Columns {
+    /// `{i}` is replaced by 0, 1, 2, …
+    Pattern(String),
+    /// The names, in order.
+    List(Vec<String>),
+}
+
+impl Columns {
+    /// The name of column `i`, or `None` past the end of a list.
+    pub fn name(&self, i: usize) -> Option<String> {
+        match self {
+            Columns::Pattern(p) => Some(p.replace("{i}", &i.to_string())),
+            Columns::List(l) => l.get(i).cloned(),
+        }
+    }
+
+    fn check(&self, what: &str, n: usize) -> Result<()> {
+        match self {
+            Columns::Pattern(p) if n > 1 && !p.contains("{i}") => Err(Error::Config(format!(
+                "column map: the {what} pattern {p:?} has no `{{i}}` but names {n} columns"
+            ))),
+            Columns::List(l) if l.len() != n => Err(Error::Config(format!(
+                "column map: {what} lists {} columns, {n} expected",
+                l.len()
+            ))),
+            _ => Ok(()),
+        }
+    }
+}
+
+/// How a log encodes the TCP pose (position and orientation in the robot base frame).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TcpLayout {
+    /// 6 cells: `x y z rx ry rz`, the orientation as a rotation vector (axis · angle, rad) —
+    /// UR `actual_TCP_pose`.
+    RotationVector,
+    /// 16 cells: a homogeneous 4×4 in column-major order (translation in cells 12–14) —
+    /// libfranka `O_T_EE`.
+    MatrixColumnMajor,
+    /// 16 cells: a homogeneous 4×4 in row-major order (translation in cells 3, 7, 11).
+    MatrixRowMajor,
+    /// 7 cells: `x y z qx qy qz qw`.
+    PositionQuaternionXyzw,
+    /// 7 cells: `x y z qw qx qy qz`.
+    PositionQuaternionWxyz,
+}
+
+impl TcpLayout {
+    /// Number of cells.
+    pub fn cells(self) -> usize {
+        match self {
+            TcpLayout::RotationVector => 6,
+            TcpLayout::MatrixColumnMajor | TcpLayout::MatrixRowMajor => 16,
+            TcpLayout::PositionQuaternionXyzw | TcpLayout::PositionQuaternionWxyz => 7,
+        }
+    }
+}
+
+/// Where and how a log stores the TCP pose.
+///
+/// TOML: `tcp = { layout = "rotation_vector", columns = "actual_TCP_pose_{i}", unit = "m" }`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TcpColumns {
+    /// Encoding of the cells.
+    pub layout: TcpLayout,
+    /// Column names ([`TcpLayout::cells`] of them; `{i}` counts from 0).
+    pub columns: Columns,
+    /// Unit of the position cells.
+    pub unit: LengthUnit,
+}
+
+/// The timestamp column.
+///
+/// TOML: `time = { column = "timestamp", unit = "s" }`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TimeColumn {
+    /// Header name.
+    pub column: String,
+    /// Unit of the decimal text.
+    pub unit: TimeUnit,
+}
+
+/// Describes where a controller CSV keeps the time, joint positions / velocities / torques,
+/// TCP pose and digital outputs. Columns are found **by header name**, never by position.
+///
+/// `time` and `q` are required: a missing column is an error naming it. `qd`, `tau`, `tcp`
+/// and `digital_out` are optional: when *none* of a group's columns is in the header the
+/// group is left empty in the [`RobotStream`]; when only some are, the first missing one is
+/// named in an error. Every other column is skipped without being parsed.
+///
+/// Deserialises from TOML (e.g. a `[robot.columns]` table of `case.toml`; unknown keys are
+/// errors). libfranka's layout, written out:
+///
+/// ```toml
+/// delimiter = ","                      # one ASCII character: " ", ",", ";", "\t"
+/// joints = 7                           # optional: else counted from the `q` pattern
+/// q = "state.q[{i}]"                   # `{i}` = 0, 1, …; or a list of names
+/// qd = "state.dq[{i}]"                 # optional
+/// tau = "state.tau_J[{i}]"             # optional, N·m
+/// # digital_out = "do_bits"            # optional, one unsigned-integer column
+///
+/// [time]
+/// column = "time"
+/// unit = "ms"                          # s | ms | us | ns; plain decimal text
+///
+/// [tcp]                                # optional
+/// layout = "matrix_column_major"       # rotation_vector | matrix_column_major |
+///                                      # matrix_row_major | position_quaternion_xyzw |
+///                                      # position_quaternion_wxyz
+/// columns = "cmd.O_T_EE_d[{i}]"
+/// unit = "m"                           # m | mm
+/// ```
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ColumnMap {
+    /// Cell separator.
+    pub delimiter: Delimiter,
+    /// Timestamp column.
+    pub time: TimeColumn,
+    /// Number of joints; `None` counts `q` pattern columns present from index 0.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub joints: Option<usize>,
+    /// Joint positions, rad.
+    pub q: Columns,
+    /// Joint velocities, rad/s.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub qd: Option<Columns>,
+    /// Joint torques, N·m (a current in A is *not* a torque: leave it out).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tau: Option<Columns>,
+    /// TCP pose in the base frame.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tcp: Option<TcpColumns>,
+    /// Digital output bits, one unsigned-integer column.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub digital_out: Option<String>,
+}
+
+impl ColumnMap {
+    /// The UR RTDE recorder CSV (space separated): `timestamp` (s), `actual_q_0..5`,
+    /// `actual_qd_0..5`, torques from `target_moment_0..5` (the `actual_current_*` columns are
+    /// amperes, not torques, and are ignored), `actual_TCP_pose_0..5` (m + rotation vector) and
+    /// `actual_digital_output_bits`.
+    pub fn ur_rtde() -> Self {
+        ColumnMap {
+            delimiter: Delimiter::SPACE,
+            time: TimeColumn {
+                column: "timestamp".into(),
+                unit: TimeUnit::S,
+            },
+            joints: Some(6),
+            q: Columns::Pattern("actual_q_{i}".into()),
+            qd: Some(Columns::Pattern("actual_qd_{i}".into())),
+            tau: Some(Columns::Pattern("target_moment_{i}".into())),
+            tcp: Some(TcpColumns {
+                layout: TcpLayout::RotationVector,
+                columns: Columns::Pattern("actual_TCP_pose_{i}".into()),
+                unit: LengthUnit::M,
+            }),
+            digital_out: Some("actual_digital_output_bits".into()),
+        }
+    }
+
+    /// libfranka's `franka::logToCSV` (comma separated; header cells may be followed by a
+    /// space in older versions): `time` (robot clock, integer ms), `state.q[0..6]`,
+    /// `state.dq[0..6]`, `state.tau_J[0..6]` (measured link-side torques, N·m) and the TCP
+    /// from `cmd.O_T_EE_d[0..15]` (column-major 4×4, m).
+    ///
+    /// libfranka logs no *measured* end-effector pose: `cmd.O_T_EE_d` is the commanded
+    /// Cartesian pose, which is only meaningful under Cartesian control (libfranka logs the
+    /// identity otherwise). Drop `tcp` from the map when the controller was joint-space.
+    pub fn libfranka() -> Self {
+        ColumnMap {
+            delimiter: Delimiter::COMMA,
+            time: TimeColumn {
+                column: "time".into(),
+                unit: TimeUnit::Ms,
+            },
+            joints: Some(7),
+            q: Columns::Pattern("state.q[{i}]".into()),
+            qd: Some(Columns::Pattern("state.dq[{i}]".into())),
+            tau: Some(Columns::Pattern("state.tau_J[{i}]".into())),
+            tcp: Some(TcpColumns {
+                layout: TcpLayout::MatrixColumnMajor,
+                columns: Columns::Pattern("cmd.O_T_EE_d[{i}]".into()),
+                unit: LengthUnit::M,
+            }),
+            digital_out: None,
+        }
+    }
+
+    /// The preset named by `case.toml`'s `robot.csv_format`: `ur_rtde` or `libfranka`.
+    pub fn preset(csv_format: &str) -> Result<Self> {
+        match csv_format {
+            "ur_rtde" => Ok(ColumnMap::ur_rtde()),
+            "libfranka" => Ok(ColumnMap::libfranka()),
+            other => Err(Error::Config(format!(
+                "robot.csv_format {other:?} is not known (known: \"ur_rtde\", \"libfranka\")"
+            ))),
+        }
+    }
+}
+
+/// Reads a controller CSV log described by [`ColumnMap`] into a [`RobotStream`] with
+/// [`TimeSource::Column`] timestamps. Joint names are `q0, q1, …` (CSV logs carry none).
+///
+/// TCP output: rotation `[w, x, y, z]`, normalised, with the first sample's `w ≥ 0` and each
+/// later sample's sign chosen to be continuous with the previous one (a rotation vector flips
+/// at π; the quaternion does not); translation in mm.
+///
+/// Every data line must have exactly as many cells as the header. Blank lines are skipped;
+/// CRLF line ends are accepted; the last line may lack its line end when it is complete.
+/// Timestamps must strictly increase.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RtdeCsvReader {
+    /// Where the fields are.
+    pub column_map: ColumnMap,
+}
+
+impl RtdeCsvReader {
+    /// A reader for `column_map`.
+    pub fn new(column_map: ColumnMap) -> Self {
+        RtdeCsvReader { column_map }
+    }
+
+    /// A reader of the UR RTDE recorder CSV.
+    pub fn ur_rtde() -> Self {
+        Self::new(ColumnMap::ur_rtde())
+    }
+
+    /// Reads `path` on the calling thread only.
+    pub fn read_sequential(&self, path: &Path) -> Result<RobotStream> {
+        let (plan, header_end, len) = self.open_plan(path)?;
+        let part = parse_range(path, &plan, header_end, len, true, len - header_end)?;
+        let part = part.map_err(|e| e.into_error(path, 2))?;
+        assemble(path, &plan, vec![part]).map_err(|e| e.into_error(path, 2))
+    }
+
+    /// Reads `path` as `parts` byte ranges split at line ends, parsed on the rayon pool and
+    /// concatenated. Gives the same stream and the same errors as [`Self::read_sequential`].
+    pub fn read_parallel(&self, path: &Path, parts: usize) -> Result<RobotStream> {
+        use rayon::prelude::*;
+        let (plan, header_end, len) = self.open_plan(path)?;
+        let bounds = split_points(path, header_end, len, parts.max(1))?;
+        let ranges: Vec<(u64, u64)> = bounds.windows(2).map(|w| (w[0], w[1])).collect();
+        let n = ranges.len();
+        let results: Vec<Result<Result<Part, PartError>>> = ranges
+            .par_iter()
+            .enumerate()
+            .map(|(k, &(a, b))| {
+                parse_range(path, &plan, a, b, k + 1 == n, (len - header_end) / n as u64)
+            })
+            .collect();
+        // Errors in file order; a part's relative line numbers become absolute by adding
+        // the lines of the parts before it.
+        let mut first_line = 2u64;
+        let mut done = Vec::with_capacity(n);
+        for r in results {
+            match r? {
+                Ok(p) => {
+                    first_line += p.lines;
+                    done.push(p);
+                }
+                Err(e) => return Err(e.into_error(path, first_line)),
+            }
+        }
+        assemble(path, &plan, done).map_err(|e| e.into_error(path, 2))
+    }
+
+    fn open_plan(&self, path: &Path) -> Result<(Plan, u64, u64)> {
+        let mut file = File::open(path).at(path)?;
+        let len = file.metadata().at(path)?.len();
+        let mut buf = vec![0u8; CSV_BUFFER_BYTES.min(len as usize + 1).max(1)];
+        let mut filled = 0;
+        let header_len = loop {
+            if let Some(i) = memchr::memchr(b'\n', &buf[..filled]) {
+                break i;
+            }
+            if filled == buf.len() {
+                return Err(Error::at_line(
+                    path,
+                    1,
+                    format!("header line is longer than {CSV_BUFFER_BYTES} bytes"),
+                ));
+            }
+            let n = read_some(&mut file, &mut buf[filled..]).at(path)?;
+            if n == 0 {
+                if filled == 0 {
+                    return Err(Error::invalid(path, "the file is empty (no header line)"));
+                }
+                break filled;
+            }
+            filled += n;
+        };
+        let plan = Plan::new(&self.column_map, &buf[..header_len])
+            .map_err(|m| Error::at_line(path, 1, m))?;
+        let header_end = (header_len as u64 + 1).min(len);
+        Ok((plan, header_end, len))
+    }
+}
+
+impl StreamReader for RtdeCsvReader {
+    type Output = RobotStream;
+
+    /// Parallel for files of at least [`PARALLEL_THRESHOLD_BYTES`] when the rayon pool has
+    /// more than one thread, sequential otherwise.
+    fn read(&self, path: &Path) -> Result<RobotStream> {
+        let threads = rayon::current_num_threads();
+        let big = std::fs::metadata(path)
+            .map(|m| m.len() >= PARALLEL_THRESHOLD_BYTES)
+            .unwrap_or(false);
+        if big && threads > 1 {
+            self.read_parallel(path, threads * 2)
+        } else {
+            self.read_sequential(path)
+        }
+    }
+}
+
+fn read_some(file: &mut File, buf: &mut [u8]) -> std::io::Result<usize> {
+    loop {
+        match file.read(buf) {
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+            r => return r,
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// Plan: what to do with each header column.
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Op {
+    /// The timestamp cell.
+    Time,
+    /// A float cell stored at `scratch[k]`.
+    Val(u32),
+    /// The digital-output integer cell.
+    Do,
+    /// Skip this many cells.
+    Skip(u32),
+}
+
+#[derive(Debug, Clone)]
+struct Plan {
+    delim: u8,
+    ops: Vec<Op>,
+    /// Header cell names, for messages.
+    names: Vec<String>,
+    /// Column index of each op (first column for `Skip`).
+    op_col: Vec<u32>,
+    columns: usize,
+    joints: usize,
+    has_qd: bool,
+    has_tau: bool,
+    tcp: Option<(TcpLayout, f64)>,
+    has_do: bool,
+    time_digits: u32,
+    /// Scratch width: q, qd, tau, tcp cells.
+    width: usize,
+    /// First scratch index of the TCP cells, and header names of the TCP group for messages.
+    tcp_at: usize,
+    tcp_names: String,
+}
+
+fn header_cells(header: &[u8], delim: u8) -> Vec<String> {
+    let header = header.strip_suffix(b"\r").unwrap_or(header);
+    let header = header.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(header);
+    header
+        .split(|&b| b == delim)
+        .map(|c| {
+            let s = String::from_utf8_lossy(c);
+            let s = s.trim_matches(|ch: char| ch == ' ' || ch == '\t');
+            s.strip_prefix('"')
+                .and_then(|s| s.strip_suffix('"'))
+                .unwrap_or(s)
+                .to_string()
+        })
+        .collect()
+}
+
+impl Plan {
+    fn new(map: &ColumnMap, header: &[u8]) -> std::result::Result<Plan, String> {
+        let delim = map.delimiter.byte();
+        let names = header_cells(header, delim);
+        let find = |name: &str| -> std::result::Result<Option<usize>, String> {
+            let mut it = names.iter().enumerate().filter(|(_, n)| *n == name);
+            match (it.next(), it.next()) {
+                (Some((i, _)), None) => Ok(Some(i)),
+                (None, _) => Ok(None),
+                (Some(_), Some(_)) => Err(format!("column `{name}` appears twice in the header")),
+            }
+        };
+        let required = |name: &str| -> std::result::Result<usize, String> {
+            find(name)?.ok_or_else(|| format!("missing required column `{name}`"))
+        };
+        // Columns of an optional group: all present, none present (→ None), or an error.
+        let group = |what: &str,
+                     cols: &Columns,
+                     n: usize|
+         -> std::result::Result<Option<Vec<usize>>, String> {
+            let mut found = Vec::with_capacity(n);
+            let mut missing = None;
+            for i in 0..n {
+                let name = cols.name(i).unwrap_or_default();
+                match find(&name)? {
+                    Some(c) => found.push(c),
+                    None => {
+                        missing.get_or_insert(name);
+                    }
+                }
+            }
+            match (found.len(), missing) {
+                (_, None) => Ok(Some(found)),
+                (0, Some(_)) => Ok(None),
+                (_, Some(m)) => Err(format!("missing column `{m}` ({what})")),
+            }
+        };
+
+        let time_col = required(&map.time.column)?;
+        let joints = match (map.joints, &map.q) {
+            (Some(n), _) => n,
+            (None, Columns::List(l)) => l.len(),
+            (None, Columns::Pattern(p)) if !p.contains("{i}") => 1,
+            (None, q) => {
+                let mut n = 0;
+                while let Some(name) = q.name(n) {
+                    if find(&name)?.is_none() {
+                        break;
+                    }
+                    n += 1;
+                }
+                n
+            }
+        };
+        if joints == 0 {
+            return Err(format!(
+                "missing required column `{}`",
+                map.q.name(0).unwrap_or_default()
+            ));
+        }
+        let check = |what: &str, c: &Columns, n: usize| c.check(what, n).map_err(|e| e.to_string());
+        check("q", &map.q, joints)?;
+        let mut q_cols = Vec::with_capacity(joints);
+        for i in 0..joints {
+            q_cols.push(required(&map.q.name(i).unwrap_or_default())?);
+        }
+        let qd_cols = match &map.qd {
+            Some(c) => {
+                check("qd", c, joints)?;
+                group("joint velocities", c, joints)?
+            }
+            None => None,
+        };
+        let tau_cols = match &map.tau {
+            Some(c) => {
+                check("tau", c, joints)?;
+                group("joint torques", c, joints)?
+            }
+            None => None,
+        };
+        let tcp_cols = match &map.tcp {
+            Some(t) => {
+                let n = t.layout.cells();
+                check("tcp", &t.columns, n)?;
+                group("TCP pose", &t.columns, n)?.map(|c| (t, c))
+            }
+            None => None,
+        };
+        let do_col = match &map.digital_out {
+            Some(name) => find(name)?,
+            None => None,
+        };
+
+        // Column → role.
+        let mut assign: Vec<(usize, Op)> = vec![(time_col, Op::Time)];
+        let mut vals: Vec<usize> = q_cols;
+        vals.extend(qd_cols.iter().flatten());
+        vals.extend(tau_cols.iter().flatten());
+        let tcp_at = vals.len();
+        if let Some((_, c)) = &tcp_cols {
+            vals.extend(c);
+        }
+        let width = vals.len();
+        assign.extend(
+            vals.iter()
+                .enumerate()
+                .map(|(k, &c)| (c, Op::Val(k as u32))),
+        );
+        if let Some(c) = do_col {
+            assign.push((c, Op::Do));
+        }
+        let mut role: Vec<Option<Op>> = vec![None; names.len()];
+        for (c, op) in assign {
+            if role[c].is_some() {
+                return Err(format!("column `{}` is mapped twice", names[c]));
+            }
+            role[c] = Some(op);
+        }
+
+        let mut ops = Vec::new();
+        let mut op_col = Vec::new();
+        for (c, r) in role.iter().enumerate() {
+            match (r, ops.last_mut()) {
+                (None, Some(Op::Skip(n))) => *n += 1,
+                (None, _) => {
+                    ops.push(Op::Skip(1));
+                    op_col.push(c as u32);
+                }
+                (Some(op), _) => {
+                    ops.push(*op);
+                    op_col.push(c as u32);
+                }
+            }
+        }
+        let tcp_names = tcp_cols
+            .as_ref()
+            .map(|(t, c)| {
+                let first = &names[c[0]];
+                let last = &names[c[c.len() - 1]];
+                format!("`{first}`..`{last}` ({:?})", t.layout)
+            })
+            .unwrap_or_default();
+        Ok(Plan {
+            delim,
+            ops,
+            op_col,
+            columns: names.len(),
+            names,
+            joints,
+            has_qd: qd_cols.is_some(),
+            has_tau: tau_cols.is_some(),
+            tcp: tcp_cols.map(|(t, _)| (t.layout, t.unit.to_mm())),
+            has_do: do_col.is_some(),
+            time_digits: map.time.unit.ns_digits(),
+            width,
+            tcp_at,
+            tcp_names,
+        })
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// Parsing one byte range.
+
+/// An error inside a part: line relative to the part's first line (0-based).
+#[derive(Debug)]
+struct PartError {
+    rel_line: u64,
+    message: String,
+}
+
+impl PartError {
+    fn into_error(self, path: &Path, first_line: u64) -> Error {
+        Error::at_line(path, first_line + self.rel_line, self.message)
+    }
+}
+
+/// Parsed columns of one byte range.
+#[derive(Debug, Default)]
+struct Part {
+    /// Lines in the range (blank ones included).
+    lines: u64,
+    /// Relative line of each sample's first and last row, for the cross-part time check.
+    first_row_line: u64,
+    last_row_line: u64,
+    t: Vec<i64>,
+    q: Vec<f64>,
+    qd: Vec<f64>,
+    tau: Vec<f64>,
+    rot: Vec<[f64; 4]>,
+    pos: Vec<[f64; 3]>,
+    dout: Vec<u32>,
+}
+
+struct RowParser<'p> {
+    plan: &'p Plan,
+    scratch: Vec<f64>,
+    part: Part,
+    prev_t: Option<i64>,
+    prev_line: u64,
+}
+
+/// Parses the lines of `[start, end)` of `path`; `last` says the range ends at EOF (so an
+/// unterminated final line is allowed). `estimate` is a byte count used to pre-size vectors.
+fn parse_range(
+    path: &Path,
+    plan: &Plan,
+    start: u64,
+    end: u64,
+    last: bool,
+    estimate: u64,
+) -> Result<std::result::Result<Part, PartError>> {
+    let mut file = File::open(path).at(path)?;
+    file.seek(SeekFrom::Start(start)).at(path)?;
+    let mut remaining = end.saturating_sub(start);
+    let mut buf = vec![0u8; CSV_BUFFER_BYTES.min(remaining as usize + 1).max(64)];
+    let (mut lo, mut hi) = (0usize, 0usize);
+    let mut rp = RowParser {
+        plan,
+        scratch: vec![0.0; plan.width],
+        part: Part::default(),
+        prev_t: None,
+        prev_line: 0,
+    };
+    let mut line = 0u64;
+    let mut sized = false;
+    loop {
+        if lo > 0 {
+            buf.copy_within(lo..hi, 0);
+            hi -= lo;
+            lo = 0;
+        }
+        let want = (buf.len() - hi).min(remaining.min(usize::MAX as u64) as usize);
+        let n = if want == 0 {
+            0
+        } else {
+            read_some(&mut file, &mut buf[hi..hi + want]).at(path)?
+        };
+        hi += n;
+        remaining -= n as u64;
+        let at_end = n == 0 || remaining == 0;
+        let data = &buf[..hi];
+        if !sized {
+            // Pre-size the columns from the first line's length.
+            sized = true;
+            if let Some(i) = memchr::memchr(b'\n', data) {
+                rp.reserve((estimate / (i as u64 + 1)) as usize + 16);
+            }
+        }
+        while let Some(i) = memchr::memchr(b'\n', &data[lo..]) {
+            if let Err(message) = rp.row(&data[lo..lo + i], line, false) {
+                return Ok(Err(PartError {
+                    rel_line: line,
+                    message,
+                }));
+            }
+            line += 1;
+            lo += i + 1;
+        }
+        if at_end {
+            if lo < hi {
+                let unterminated = last;
+                if let Err(message) = rp.row(&data[lo..hi], line, unterminated) {
+                    return Ok(Err(PartError {
+                        rel_line: line,
+                        message,
+                    }));
+                }
+                line += 1;
+            }
+            break;
+        }
+        if lo == 0 && hi == buf.len() {
+            return Ok(Err(PartError {
+                rel_line: line,
+                message: format!("line is longer than {CSV_BUFFER_BYTES} bytes"),
+            }));
+        }
+    }
+    rp.part.lines = line;
+    Ok(Ok(rp.part))
+}
+
+/// 10^k for k ≤ 22: exactly representable, so `m / 10^k` is correctly rounded for m ≤ 2^53.
+const POW10: [f64; 23] = [
+    1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9, 1e10, 1e11, 1e12, 1e13, 1e14, 1e15, 1e16,
+    1e17, 1e18, 1e19, 1e20, 1e21, 1e22,
+];
+
+/// `copysign` sources for a positive and a negative cell.
+const SIGNS: [f64; 2] = [1.0, -1.0];
+
+/// 10^k as integers, k ≤ 8.
+const POW10_U64: [u64; 9] = [
+    1,
+    10,
+    100,
+    1_000,
+    10_000,
+    100_000,
+    1_000_000,
+    10_000_000,
+    100_000_000,
+];
+
+const ONES: u64 = 0x0101_0101_0101_0101;
+const HIGHS: u64 = 0x8080_8080_8080_8080;
+const ZEROS: u64 = 0x3030_3030_3030_3030;
+
+/// Eight ASCII digits (first digit in the lowest byte) as a number (SWAR, 3 multiplies).
+#[inline(always)]
+fn swar8(v: u64) -> u64 {
+    const MASK: u64 = 0x0000_00FF_0000_00FF;
+    const MUL1: u64 = 0x000F_4240_0000_0064;
+    const MUL2: u64 = 0x0000_2710_0000_0001;
+    let v = v.wrapping_sub(ZEROS);
+    let v = v.wrapping_mul(10).wrapping_add(v >> 8);
+    (v & MASK)
+        .wrapping_mul(MUL1)
+        .wrapping_add(((v >> 16) & MASK).wrapping_mul(MUL2))
+        >> 32
+}
+
+/// Appends the decimal digits starting at `line[i]` to `m` (wrapping: the caller bounds the
+/// digit count) and returns the new `m` and the end of the digits. Eight bytes at a time.
+#[inline(always)]
+fn take_digits(line: &[u8], mut i: usize, mut m: u64) -> (u64, usize) {
+    while let Some(Ok(chunk)) = line.get(i..i + 8).map(<[u8; 8]>::try_from) {
+        let v = u64::from_le_bytes(chunk);
+        // Byte-wise "is not a digit": x = b − '0' (as xor) ≥ 10. Carries only leave bytes
+        // that are already non-digits, so the lowest flagged byte is exact.
+        let x = v ^ ZEROS;
+        let non_digit = (x.wrapping_add(0x7676_7676_7676_7676) | x) & HIGHS;
+        let n = (non_digit.trailing_zeros() / 8) as usize;
+        if n == 0 {
+            return (m, i);
+        }
+        let w = if n == 8 {
+            v
+        } else {
+            (v << (8 * (8 - n))) | (ZEROS >> (8 * n))
+        };
+        m = m.wrapping_mul(POW10_U64[n]).wrapping_add(swar8(w));
+        i += n;
+        if n < 8 {
+            return (m, i);
+        }
+    }
+    while let Some(&b) = line.get(i) {
+        let d = b.wrapping_sub(b'0');
+        if d >= 10 {
+            break;
+        }
+        m = m.wrapping_mul(10).wrapping_add(d as u64);
+        i += 1;
+    }
+    (m, i)
+}
+
+/// Offset of the first `d` in `line[i..]` (SWAR for short distances), or `None`.
+#[inline(always)]
+fn find_byte(line: &[u8], mut i: usize, d: u8) -> Option<usize> {
+    let splat = ONES.wrapping_mul(d as u64);
+    let start = i;
+    while let Some(Ok(chunk)) = line.get(i..i + 8).map(<[u8; 8]>::try_from) {
+        let x = u64::from_le_bytes(chunk) ^ splat;
+        let zero = x.wrapping_sub(ONES) & !x & HIGHS;
+        if zero != 0 {
+            return Some(i - start + (zero.trailing_zeros() / 8) as usize);
+        }
+        i += 8;
+    }
+    line.get(i..)?
+        .iter()
+        .position(|&b| b == d)
+        .map(|p| i - start + p)
+}
+
+/// Parses a float starting at `line[i]`. Returns the value and the end of the number, or
+/// `None` when the fast path does not apply (exponent, too many digits, not a number).
+#[inline(always)]
+fn fast_f64(line: &[u8], i: usize) -> Option<(f64, usize)> {
+    // Branch-free sign: a random sign per cell would mispredict half the time.
+    let first = line.get(i).copied().unwrap_or(0);
+    let neg = first == b'-';
+    let i = i + (neg | (first == b'+')) as usize;
+    // The sign stays in the FP domain (`copysign`): moving the quotient to an integer
+    // register would wait for the division.
+    let sign = SIGNS[neg as usize];
+    // Loop-free path for `D{1,7}.D{0,7}` with 16 bytes readable: the common shape.
+    if let Some(Ok(w)) = line.get(i..i + 8).map(<[u8; 8]>::try_from) {
+        let w = u64::from_le_bytes(w);
+        let p = first_non_digit(w);
+        if p > 0 && p < 8 && (w >> (8 * p)) as u8 == b'.' {
+            let fs = i + p + 1;
+            if let Some(Ok(f)) = line.get(fs..fs + 8).map(<[u8; 8]>::try_from) {
+                let f = u64::from_le_bytes(f);
+                let n = first_non_digit(f);
+                let after = line.get(fs + n).copied().unwrap_or(b' ');
+                if n < 8 && after | 0x20 != b'e' {
+                    let int = swar8((w << (8 * (8 - p))) | (ZEROS >> (8 * p)));
+                    let frac = if n == 0 {
+                        0
+                    } else {
+                        swar8((f << (8 * (8 - n))) | (ZEROS >> (8 * n)))
+                    };
+                    let m = int * POW10_U64[n] + frac;
+                    // m < 10^15 < 2^53: exact as i64 → f64, and the quotient correctly rounded.
+                    let v = (m as i64) as f64 / POW10[n];
+                    return Some((v.copysign(sign), fs + n));
+                }
+            }
+        }
+    }
+    fast_f64_general(line, i, sign)
+}
+
+/// Index (0..=8) of the first byte of `w` (lowest first) that is not an ASCII digit.
+#[inline(always)]
+fn first_non_digit(w: u64) -> usize {
+    let x = w ^ ZEROS;
+    let non_digit = (x.wrapping_add(0x7676_7676_7676_7676) | x) & HIGHS;
+    (non_digit.trailing_zeros() / 8) as usize
+}
+
+#[inline(always)]
+fn fast_f64_general(line: &[u8], mut i: usize, sign: f64) -> Option<(f64, usize)> {
+    let int_start = i;
+    let (mut m, end) = take_digits(line, i, 0);
+    i = end;
+    let mut digits = i - int_start;
+    let mut frac = 0usize;
+    if line.get(i) == Some(&b'.') {
+        i += 1;
+        let fs = i;
+        let (m2, end) = take_digits(line, i, m);
+        m = m2;
+        i = end;
+        frac = i - fs;
+        digits += frac;
+    }
+    if digits == 0 || digits > 19 || frac > 22 || m > (1u64 << 53) {
+        return None;
+    }
+    if matches!(line.get(i), Some(b'e' | b'E')) {
+        return None;
+    }
+    let v = (m as i64) as f64 / POW10[frac];
+    Some((v.copysign(sign), i))
+}
+
+/// Parses a decimal timestamp into integer ns (`digits` = decimals of ns per unit); the
+/// fraction is rounded half away from zero at 1 ns.
+fn parse_time_ns(cell: &[u8], digits: u32) -> std::result::Result<i64, &'static str> {
+    let (neg, body) = match cell.first() {
+        Some(b'-') => (true, &cell[1..]),
+        Some(b'+') => (false, &cell[1..]),
+        _ => (false, cell),
+    };
+    let (int, frac) = match memchr::memchr(b'.', body) {
+        Some(p) => (&body[..p], &body[p + 1..]),
+        None => (body, &body[body.len()..]),
+    };
+    if int.is_empty() && frac.is_empty() {
+        return Err("empty timestamp");
+    }
+    let scale = 10i64.pow(digits);
+    let mut whole: i64 = 0;
+    for &b in int {
+        let d = b.wrapping_sub(b'0');
+        if d >= 10 {
+            return Err("not a plain decimal number");
+        }
+        whole = whole
+            .checked_mul(10)
+            .and_then(|w| w.checked_add(d as i64))
+            .ok_or("out of range")?;
+    }
+    let mut f: i64 = 0;
+    let mut round_up = false;
+    for (k, &b) in frac.iter().enumerate() {
+        let d = b.wrapping_sub(b'0');
+        if d >= 10 {
+            return Err("not a plain decimal number");
+        }
+        if (k as u32) < digits {
+            f = f * 10 + d as i64;
+        } else if k as u32 == digits {
+            round_up = d >= 5;
+        }
+    }
+    let kept = (frac.len() as u32).min(digits);
+    f *= 10i64.pow(digits - kept);
+    let ns = whole
+        .checked_mul(scale)
+        .and_then(|w| w.checked_add(f + round_up as i64))
+        .ok_or("out of range")?;
+    Ok(if neg { -ns } else { ns })
+}
+
+impl RowParser<'_> {
+    fn reserve(&mut self, rows: usize) {
+        let rows = rows.min(1 << 28);
+        let p = self.plan;
+        let j = p.joints;
+        self.part.t.reserve(rows);
+        self.part.q.reserve(rows * j);
+        if p.has_qd {
+            self.part.qd.reserve(rows * j);
+        }
+        if p.has_tau {
+            self.part.tau.reserve(rows * j);
+        }
+        if p.tcp.is_some() {
+            self.part.rot.reserve(rows);
+            self.part.pos.reserve(rows);
+        }
+        if p.has_do {
+            self.part.dout.reserve(rows);
+        }
+    }
+
+    /// The cell starting at `at` (up to the next delimiter), for messages.
+    fn cell(&self, line: &[u8], at: usize) -> String {
+        let rest = &line[at.min(line.len())..];
+        let end = memchr::memchr(self.plan.delim, rest).unwrap_or(rest.len());
+        let s = String::from_utf8_lossy(&rest[..end.min(64)]).into_owned();
+        if s.is_empty() {
+            "(empty)".into()
+        } else {
+            format!("`{s}`")
+        }
+    }
+
+    fn column_count(&self, line: &[u8]) -> usize {
+        memchr::memchr_iter(self.plan.delim, line).count() + 1
+    }
+
+    fn count_error(&self, line: &[u8], unterminated: bool) -> String {
+        let n = self.column_count(line);
+        let m = self.plan.columns;
+        if unterminated && n < m {
+            format!("truncated line: the file ends in the middle of a row ({n} of {m} columns)")
+        } else {
+            format!("wrong column count: {n} columns, the header has {m}")
+        }
+    }
+
+    /// Slow path for a float cell: trims spaces (when they are not the delimiter) and hands
+    /// the cell to `fast_float2`. Returns the value and the end of the cell.
+    #[cold]
+    fn slow_f64(
+        &self,
+        line: &[u8],
+        at: usize,
+        col: u32,
+    ) -> std::result::Result<(f64, usize), String> {
+        let rest = &line[at..];
+        let end = memchr::memchr(self.plan.delim, rest).unwrap_or(rest.len());
+        let mut cell = &rest[..end];
+        if self.plan.delim != b' ' && self.plan.delim != b'\t' {
+            cell = cell.trim_ascii();
+        }
+        match fast_float2::parse::<f64, _>(cell) {
+            Ok(v) if v.is_finite() => Ok((v, at + end)),
+            Ok(_) => Err(format!(
+                "column `{}`: non-finite value {}",
+                self.plan.names[col as usize],
+                self.cell(line, at)
+            )),
+            Err(_) => Err(format!(
+                "column `{}`: cannot parse {} as a number",
+                self.plan.names[col as usize],
+                self.cell(line, at)
+            )),
+        }
+    }
+
+    /// Parses one line (without its `\n`). `unterminated`: the last line of the file, with no
+    /// line end.
+    #[inline]
+    fn row(
+        &mut self,
+        line: &[u8],
+        rel_line: u64,
+        unterminated: bool,
+    ) -> std::result::Result<(), String> {
+        let line = line.strip_suffix(b"\r").unwrap_or(line);
+        if line.is_empty() {
+            return Ok(());
+        }
+        self.row_inner(line, rel_line, unterminated)
+            .map_err(|message| {
+                // A wrong cell count explains any cell error (a cut-off row ends in a partial cell).
+                if self.column_count(line) != self.plan.columns {
+                    self.count_error(line, unterminated)
+                } else {
+                    message
+                }
+            })
+    }
+
+    #[inline(always)]
+    fn row_inner(
+        &mut self,
+        line: &[u8],
+        rel_line: u64,
+        unterminated: bool,
+    ) -> std::result::Result<(), String> {
+        let plan = self.plan;
+        let d = plan.delim;
+        let len = line.len();
+        let mut pos = 0usize;
+        let mut at_end = false;
+        let mut t = 0i64;
+        let mut dout = 0u32;
+        for (oi, &op) in plan.ops.iter().enumerate() {
+            if at_end {
+                return Err(self.count_error(line, unterminated));
+            }
+            match op {
+                Op::Val(k) => {
+                    let (v, end) = match fast_f64(line, pos) {
+                        Some((v, e)) if e == len || line[e] == d => (v, e),
+                        _ => self.slow_f64(line, pos, plan.op_col[oi])?,
+                    };
+                    // `k < width` by construction of the plan.
+                    if let Some(s) = self.scratch.get_mut(k as usize) {
+                        *s = v;
+                    }
+                    if end == len {
+                        at_end = true;
+                    } else {
+                        pos = end + 1;
+                    }
+                }
+                Op::Skip(n) => {
+                    if oi + 1 == plan.ops.len() {
+                        // Trailing columns: only their count matters.
+                        if memchr::memchr_iter(d, &line[pos..]).count() + 1 != n as usize {
+                            return Err(self.count_error(line, unterminated));
+                        }
+                        at_end = true;
+                    } else {
+                        for _ in 0..n {
+                            if at_end {
+                                return Err(self.count_error(line, unterminated));
+                            }
+                            match find_byte(line, pos, d) {
+                                Some(i) => pos += i + 1,
+                                None => at_end = true,
+                            }
+                        }
+                    }
+                }
+                Op::Time => {
+                    let rest = &line[pos..];
+                    let end = find_byte(line, pos, d).unwrap_or(rest.len());
+                    let cell = rest[..end].trim_ascii();
+                    t = parse_time_ns(cell, plan.time_digits).map_err(|why| {
+                        format!(
+                            "column `{}`: cannot parse {} as a timestamp ({why})",
+                            plan.names[plan.op_col[oi] as usize],
+                            self.cell(line, pos)
+                        )
+                    })?;
+                    if pos + end == len {
+                        at_end = true;
+                    } else {
+                        pos += end + 1;
+                    }
+                }
+                Op::Do => {
+                    let rest = &line[pos..];
+                    let end = find_byte(line, pos, d).unwrap_or(rest.len());
+                    let cell = rest[..end].trim_ascii();
+                    let parsed = std::str::from_utf8(cell)
+                        .ok()
+                        .and_then(|s| s.parse::<u64>().ok())
+                        .and_then(|v| u32::try_from(v).ok());
+                    dout = parsed.ok_or_else(|| {
+                        format!(
+                            "column `{}`: {} is not an unsigned 32-bit integer",
+                            plan.names[plan.op_col[oi] as usize],
+                            self.cell(line, pos)
+                        )
+                    })?;
+                    if pos + end == len {
+                        at_end = true;
+                    } else {
+                        pos += end + 1;
+                    }
+                }
+            }
+        }
+        if !at_end {
+            return Err(self.count_error(line, unterminated));
+        }
+        if let Some(prev) = self.prev_t {
+            if t <= prev {
+                let what = if t == prev {
+                    "duplicate timestamp"
+                } else {
+                    "timestamp goes backwards"
+                };
+                return Err(format!(
+                    "{what}: {t} ns is not after {prev} ns (the row {} line(s) before)",
+                    rel_line - self.prev_line
+                ));
+            }
+        } else {
+            self.part.first_row_line = rel_line;
+        }
+        self.prev_t = Some(t);
+        self.prev_line = rel_line;
+        self.part.last_row_line = rel_line;
+
+        let j = plan.joints;
+        let s = &self.scratch;
+        let part = &mut self.part;
+        part.t.push(t);
+        part.q.extend_from_slice(&s[..j]);
+        let mut k = j;
+        if plan.has_qd {
+            part.qd.extend_from_slice(&s[k..k + j]);
+            k += j;
+        }
+        if plan.has_tau {
+            part.tau.extend_from_slice(&s[k..k + j]);
+        }
+        if let Some((layout, to_mm)) = plan.tcp {
+            let cells = &s[plan.tcp_at..plan.tcp_at + layout.cells()];
+            let (rot, pos) = tcp_pose(layout, cells)
+                .map_err(|why| format!("TCP columns {}: {why}", plan.tcp_names))?;
+            part.rot.push(rot);
+            part.pos
+                .push([pos[0] * to_mm, pos[1] * to_mm, pos[2] * to_mm]);
+        }
+        if plan.has_do {
+            part.dout.push(dout);
+        }
+        Ok(())
+    }
+}
+
+/// Unit quaternion `[w, x, y, z]` of a rotation vector (axis · angle, rad); exact at 0 and
+/// well conditioned up to and beyond π.
+pub fn quaternion_from_rotvec(r: [f64; 3]) -> [f64; 4] {
+    let th2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2];
+    let th = th2.sqrt();
+    let (w, s) = if th < 1e-6 {
+        // sin(θ/2)/θ = 1/2 − θ²/48 + …, cos(θ/2) = 1 − θ²/8 + …
+        (1.0 - th2 / 8.0, 0.5 - th2 / 48.0)
+    } else {
+        let (sn, cs) = (0.5 * th).sin_cos();
+        (cs, sn / th)
+    };
+    normalize4([w, s * r[0], s * r[1], s * r[2]])
+}
+
+fn normalize4(q: [f64; 4]) -> [f64; 4] {
+    let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
+    [q[0] / n, q[1] / n, q[2] / n, q[3] / n]
+}
+
+/// Unit quaternion `[w, x, y, z]` of a row-major 3×3 rotation (Shepperd's method), after
+/// checking that it is a proper rotation within `tol`.
+pub fn quaternion_from_matrix(r: [[f64; 3]; 3], tol: f64) -> std::result::Result<[f64; 4], String> {
+    for i in 0..3 {
+        for j in 0..3 {
+            let dot: f64 = (0..3).map(|k| r[k][i] * r[k][j]).sum();
+            let want = if i == j { 1.0 } else { 0.0 };
+            if (dot - want).abs() > tol || dot.is_nan() {
+                return Err(format!(
+                    "the rotation is not orthonormal (column {i}·column {j} = {dot})"
+                ));
+            }
+        }
+    }
+    let det = r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1])
+        - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
+        + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0]);
+    if det <= 0.0 {
+        return Err(format!("the rotation has determinant {det} (a reflection)"));
+    }
+    let tr = r[0][0] + r[1][1] + r[2][2];
+    let q = if tr >= r[0][0] && tr >= r[1][1] && tr >= r[2][2] {
+        let s = 2.0 * (1.0 + tr).sqrt();
+        [
+            0.25 * s,
+            (r[2][1] - r[1][2]) / s,
+            (r[0][2] - r[2][0]) / s,
+            (r[1][0] - r[0][1]) / s,
+        ]
+    } else if r[0][0] >= r[1][1] && r[0][0] >= r[2][2] {
+        let s = 2.0 * (1.0 + r[0][0] - r[1][1] - r[2][2]).sqrt();
+        [
+            (r[2][1] - r[1][2]) / s,
+            0.25 * s,
+            (r[0][1] + r[1][0]) / s,
+            (r[0][2] + r[2][0]) / s,
+        ]
+    } else if r[1][1] >= r[2][2] {
+        let s = 2.0 * (1.0 + r[1][1] - r[0][0] - r[2][2]).sqrt();
+        [
+            (r[0][2] - r[2][0]) / s,
+            (r[0][1] + r[1][0]) / s,
+            0.25 * s,
+            (r[1][2] + r[2][1]) / s,
+        ]
+    } else {
+        let s = 2.0 * (1.0 + r[2][2] - r[0][0] - r[1][1]).sqrt();
+        [
+            (r[1][0] - r[0][1]) / s,
+            (r[0][2] + r[2][0]) / s,
+            (r[1][2] + r[2][1]) / s,
+            0.25 * s,
+        ]
+    };
+    Ok(normalize4(q))
+}
+
+/// Normalises a quaternion `[w, x, y, z]` whose norm must be within 1e-3 of 1.
+pub(crate) fn unit_quaternion(q: [f64; 4]) -> std::result::Result<[f64; 4], String> {
+    let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
+    if (n - 1.0).abs() > 1e-3 || n.is_nan() {
+        return Err(format!("the quaternion has norm {n}, not 1"));
+    }
+    Ok([q[0] / n, q[1] / n, q[2] / n, q[3] / n])
+}
+
+fn tcp_pose(layout: TcpLayout, c: &[f64]) -> std::result::Result<([f64; 4], [f64; 3]), String> {
+    Ok(match layout {
+        TcpLayout::RotationVector => (
+            quaternion_from_rotvec([c[3], c[4], c[5]]),
+            [c[0], c[1], c[2]],
+        ),
+        TcpLayout::MatrixColumnMajor | TcpLayout::MatrixRowMajor => {
+            let at = |r: usize, col: usize| {
+                if layout == TcpLayout::MatrixColumnMajor {
+                    c[col * 4 + r]
+                } else {
+                    c[r * 4 + col]
+                }
+            };
+            let bottom = [at(3, 0), at(3, 1), at(3, 2), at(3, 3)];
+            if bottom != [0.0, 0.0, 0.0, 1.0] {
+                return Err(format!(
+                    "the last row of the 4×4 is {bottom:?}, not [0, 0, 0, 1]"
+                ));
+            }
+            let r = [
+                [at(0, 0), at(0, 1), at(0, 2)],
+                [at(1, 0), at(1, 1), at(1, 2)],
+                [at(2, 0), at(2, 1), at(2, 2)],
+            ];
+            (
+                quaternion_from_matrix(r, 1e-4)?,
+                [at(0, 3), at(1, 3), at(2, 3)],
+            )
+        }
+        TcpLayout::PositionQuaternionXyzw => (
+            unit_quaternion([c[6], c[3], c[4], c[5]])?,
+            [c[0], c[1], c[2]],
+        ),
+        TcpLayout::PositionQuaternionWxyz => (
+            unit_quaternion([c[3], c[4], c[5], c[6]])?,
+            [c[0], c[1], c[2]],
+        ),
+    })
+}
+
+/// Makes a quaternion column sign-continuous: the first has `w ≥ 0`, each later one is
+/// negated when its dot product with its predecessor is negative. NaN entries (missing poses)
+/// are passed over without resetting the reference.
+pub(crate) fn make_sign_continuous(q: &mut [[f64; 4]]) {
+    let mut prev: Option<[f64; 4]> = None;
+    for x in q.iter_mut() {
+        if x.iter().any(|v| v.is_nan()) {
+            continue;
+        }
+        let flip = match prev {
+            None => x[0] < 0.0,
+            Some(p) => p[0] * x[0] + p[1] * x[1] + p[2] * x[2] + p[3] * x[3] < 0.0,
+        };
+        if flip {
+            *x = x.map(|v| -v);
+        }
+        prev = Some(*x);
+    }
+}
+
+/// Byte offsets splitting `[header_end, len)` into about `parts` ranges at line starts.
+fn split_points(path: &Path, header_end: u64, len: u64, parts: usize) -> Result<Vec<u64>> {
+    let mut points = vec![header_end];
+    let span = len.saturating_sub(header_end);
+    let mut file = File::open(path).at(path)?;
+    let mut window = vec![0u8; 64 << 10];
+    for k in 1..parts as u64 {
+        let target = header_end + span * k / parts as u64;
+        if target <= *points.last().unwrap_or(&header_end) {
+            continue;
+        }
+        // The first line start at or after `target`: one past the first `\n` at ≥ target − 1.
+        let mut at = target - 1;
+        file.seek(SeekFrom::Start(at)).at(path)?;
+        let found = loop {
+            let n = read_some(&mut file, &mut window).at(path)?;
+            if n == 0 {
+                break None;
+            }
+            if let Some(i) = memchr::memchr(b'\n', &window[..n]) {
+                break Some(at + i as u64 + 1);
+            }
+            at += n as u64;
+        };
+        match found {
+            Some(p) if p < len && p > *points.last().unwrap_or(&header_end) => points.push(p),
+            Some(_) => {}
+            None => break,
+        }
+    }
+    points.push(len);
+    points.dedup();
+    if points.len() < 2 {
+        points.push(len);
+    }
+    Ok(points)
+}
+
+/// Concatenates parts into the stream, checking time order across part boundaries.
+fn assemble(
+    path: &Path,
+    plan: &Plan,
+    parts: Vec<Part>,
+) -> std::result::Result<RobotStream, PartError> {
+    let mut out = RobotStream {
+        source: path.to_path_buf(),
+        time_source: Some(TimeSource::Column),
+        joint_names: (0..plan.joints).map(|i| format!("q{i}")).collect(),
+        ..Default::default()
+    };
+    let rows: usize = parts.iter().map(|p| p.t.len()).sum();
+    let single = parts.len() == 1;
+    let mut line_base = 0u64;
+    let mut prev: Option<(i64, u64)> = None;
+    for mut p in parts {
+        if let (Some((pt, pl)), Some(&t0)) = (prev, p.t.first()) {
+            if t0 <= pt {
+                let what = if t0 == pt {
+                    "duplicate timestamp"
+                } else {
+                    "timestamp goes backwards"
+                };
+                let line = line_base + p.first_row_line;
+                return Err(PartError {
+                    rel_line: line,
+                    message: format!(
+                        "{what}: {t0} ns is not after {pt} ns (the row {} line(s) before)",
+                        line - pl
+                    ),
+                });
+            }
+        }
+        if let Some(&tl) = p.t.last() {
+            prev = Some((tl, line_base + p.last_row_line));
+        }
+        line_base += p.lines;
+        if single {
+            out.t_dev_ns = std::mem::take(&mut p.t);
+            out.q_rad = std::mem::take(&mut p.q);
+            out.qd_rad_s = std::mem::take(&mut p.qd);
+            out.tau_nm = std::mem::take(&mut p.tau);
+            out.tcp_rotation_wxyz = std::mem::take(&mut p.rot);
+            out.tcp_translation_mm = std::mem::take(&mut p.pos);
+            out.digital_out = std::mem::take(&mut p.dout);
+        } else {
+            if out.t_dev_ns.capacity() == 0 {
+                out.t_dev_ns.reserve(rows);
+                out.q_rad.reserve(rows * plan.joints);
+            }
+            out.t_dev_ns.extend_from_slice(&p.t);
+            out.q_rad.extend_from_slice(&p.q);
+            out.qd_rad_s.extend_from_slice(&p.qd);
+            out.tau_nm.extend_from_slice(&p.tau);
+            out.tcp_rotation_wxyz.extend_from_slice(&p.rot);
+            out.tcp_translation_mm.extend_from_slice(&p.pos);
+            out.digital_out.extend_from_slice(&p.dout);
+        }
+    }
+    make_sign_continuous(&mut out.tcp_rotation_wxyz);
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::PathBuf;
+
+    fn fixture() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/tiny")
+    }
+
+    fn write(dir: &tempfile::TempDir, name: &str, text: &str) -> PathBuf {
+        let p = dir.path().join(name);
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+
+    const UR_HEADER: &str = "timestamp actual_q_0 actual_q_1 actual_q_2 actual_q_3 actual_q_4 actual_q_5 actual_qd_0 actual_qd_1 actual_qd_2 actual_qd_3 actual_qd_4 actual_qd_5 target_moment_0 target_moment_1 target_moment_2 target_moment_3 target_moment_4 target_moment_5 actual_TCP_pose_0 actual_TCP_pose_1 actual_TCP_pose_2 actual_TCP_pose_3 actual_TCP_pose_4 actual_TCP_pose_5 actual_digital_output_bits robot_mode";
+
+    fn ur_row(t: &str, x: f64) -> String {
+        let mut s = t.to_string();
+        for i in 0..24 {
+            s.push_str(&format!(" {:.7}", x + i as f64 * 0.01));
+        }
+        s.push_str(" 1 7");
+        s
+    }
+
+    #[test]
+    fn fixture_reads_with_truth_sample_count() {
+        let case = fixture();
+        let truth = crate::synth::read_truth(&case).unwrap();
+        let s = RtdeCsvReader::ur_rtde()
+            .read(&case.join("robot/rtde.csv"))
+            .unwrap();
+        assert_eq!(s.len(), truth.robot.samples);
+        assert_eq!(s.joints(), 6);
+        assert_eq!(s.time_source, Some(TimeSource::Column));
+        assert_eq!(s.t_dev_ns[0], truth.robot.first_device_ns);
+        for (k, t) in s.t_dev_ns.iter().enumerate() {
+            assert_eq!(
+                *t,
+                truth.robot.first_device_ns + k as i64 * truth.robot.period_ns
+            );
+        }
+        assert_eq!(s.q_rad.len(), 6 * s.len());
+        assert_eq!(s.qd_rad_s.len(), 6 * s.len());
+        assert_eq!(s.tau_nm.len(), 6 * s.len());
+        assert_eq!(s.tcp_rotation_wxyz.len(), s.len());
+        assert_eq!(s.digital_out.len(), s.len());
+        // First row of the fixture.
+        assert!((s.q(0)[0] - 0.5855601).abs() < 1e-15);
+        assert!((s.tau_nm[0] - 0.0442133).abs() < 1e-15);
+        assert!((s.tcp_translation_mm[0][0] - 421.3178).abs() < 1e-9);
+        assert!(s.digital_out.contains(&1));
+        // Sequential and parallel agree exactly.
+        let r = RtdeCsvReader::ur_rtde();
+        let p = r.read_parallel(&case.join("robot/rtde.csv"), 7).unwrap();
+        assert_eq!(p, s);
+    }
+
+    #[test]
+    fn timestamps_are_exact_integers() {
+        assert_eq!(parse_time_ns(b"48212.281000", 9), Ok(48_212_281_000_000));
+        assert_eq!(
+            parse_time_ns(b"1772441227.123456789", 9),
+            Ok(1_772_441_227_123_456_789)
+        );
+        assert_eq!(parse_time_ns(b"0.0000000015", 9), Ok(2));
+        assert_eq!(parse_time_ns(b"-1.5", 9), Ok(-1_500_000_000));
+        assert_eq!(parse_time_ns(b"12", 9), Ok(12_000_000_000));
+        assert_eq!(parse_time_ns(b"12.", 9), Ok(12_000_000_000));
+        assert_eq!(parse_time_ns(b"1234", 6), Ok(1_234_000_000));
+        assert_eq!(parse_time_ns(b"1.5", 0), Ok(2));
+        assert!(parse_time_ns(b"1e3", 9).is_err());
+        assert!(parse_time_ns(b"", 9).is_err());
+        assert!(parse_time_ns(b"99999999999999999999", 9).is_err());
+        assert!(parse_time_ns(b"9999999999.5", 9).is_err());
+    }
+
+    #[test]
+    fn fast_float_path_matches_std() {
+        for s in [
+            "0.5855601",
+            "-1.5011202",
+            "0",
+            "-0.0000000",
+            "123456789.1234567",
+            "1.5e-3",
+            "1e5",
+            "12345678901234567890.5",
+            "0.1",
+            "3.14159265358979",
+            "-7",
+            ".5",
+            "5.",
+        ] {
+            let want: f64 = s.parse().unwrap();
+            let got = match fast_f64(s.as_bytes(), 0) {
+                Some((v, e)) if e == s.len() => v,
+                _ => fast_float2::parse(s).unwrap(),
+            };
+            assert_eq!(got.to_bits(), want.to_bits(), "{s}");
+        }
+    }
+
+    #[test]
+    fn swar_helpers_match_scalar() {
+        let mut rng = 0x9E37_79B9_7F4A_7C15u64;
+        let alphabet = b"0123456789.-, e/:";
+        for _ in 0..20_000 {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            let len = (rng % 24) as usize;
+            let s: Vec<u8> = (0..len)
+                .map(|k| {
+                    let r = rng.rotate_left(k as u32 * 5);
+                    if r % 3 == 0 {
+                        alphabet[(r >> 8) as usize % alphabet.len()]
+                    } else {
+                        b'0' + (r >> 16) as u8 % 10
+                    }
+                })
+                .collect();
+            for i in 0..=s.len() {
+                let end = i + s[i..].iter().take_while(|b| b.is_ascii_digit()).count();
+                let want = s[i..end].iter().fold(7u64, |m, &b| {
+                    m.wrapping_mul(10).wrapping_add((b - b'0') as u64)
+                });
+                assert_eq!(
+                    take_digits(&s, i, 7),
+                    (want, end),
+                    "{:?} at {i}",
+                    String::from_utf8_lossy(&s)
+                );
+                for d in [b',', b' ', b'.'] {
+                    let want = s[i..].iter().position(|&b| b == d);
+                    assert_eq!(find_byte(&s, i, d), want);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn rotation_vectors_near_zero_and_pi() {
+        let q = quaternion_from_rotvec([0.0, 0.0, 0.0]);
+        assert_eq!(q, [1.0, 0.0, 0.0, 0.0]);
+        let q = quaternion_from_rotvec([1e-9, 0.0, 0.0]);
+        assert!((q[1] - 5e-10).abs() < 1e-20 && (q[0] - 1.0).abs() < 1e-15);
+        let pi = std::f64::consts::PI;
+        let q = quaternion_from_rotvec([0.0, 0.0, pi]);
+        assert!(q[0].abs() < 1e-15 && (q[3] - 1.0).abs() < 1e-15);
+        // Crossing π: the rotation vector flips, the quaternion column stays continuous.
+        let mut col = vec![
+            quaternion_from_rotvec([0.0, 0.0, pi - 1e-3]),
+            quaternion_from_rotvec([0.0, 0.0, -(pi - 1e-3)]),
+        ];
+        make_sign_continuous(&mut col);
+        let dot: f64 = (0..4).map(|i| col[0][i] * col[1][i]).sum();
+        assert!(dot > 0.999);
+        // Matrix path agrees with the rotation vector path.
+        let v = [0.3, -0.2, 2.9];
+        let r = crate::synth::kinematics::rotation_from_rotvec(&nalgebra::Vector3::from(v));
+        let m = r.to_rotation_matrix();
+        let mm = [
+            [m[(0, 0)], m[(0, 1)], m[(0, 2)]],
+            [m[(1, 0)], m[(1, 1)], m[(1, 2)]],
+            [m[(2, 0)], m[(2, 1)], m[(2, 2)]],
+        ];
+        let a = quaternion_from_matrix(mm, 1e-9).unwrap();
+        let b = quaternion_from_rotvec(v);
+        let dot: f64 = (0..4).map(|i| a[i] * b[i]).sum();
+        assert!((dot.abs() - 1.0).abs() < 1e-12);
+        assert!(
+            quaternion_from_matrix([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]], 1e-6)
+                .is_err()
+        );
+    }
+
+    fn err_of(text: &str) -> String {
+        let dir = tempfile::tempdir().unwrap();
+        let p = write(&dir, "bad.csv", text);
+        let seq = RtdeCsvReader::ur_rtde()
+            .read_sequential(&p)
+            .unwrap_err()
+            .to_string();
+        let par = RtdeCsvReader::ur_rtde()
+            .read_parallel(&p, 3)
+            .unwrap_err()
+            .to_string();
+        assert_eq!(seq, par, "sequential and parallel report the same error");
+        assert!(seq.contains("bad.csv"), "{seq}");
+        seq
+    }
+
+    #[test]
+    fn bad_csvs_name_file_line_and_problem() {
+        let good = vec![
+            UR_HEADER.to_string(),
+            ur_row("10.000000", 0.1),
+            ur_row("10.002000", 0.2),
+            ur_row("10.004000", 0.3),
+        ];
+        let join = |rows: &[String]| rows.join("\n") + "\n";
+        let dir = tempfile::tempdir().unwrap();
+        let ok = RtdeCsvReader::ur_rtde()
+            .read(&write(&dir, "ok.csv", &join(&good)))
+            .unwrap();
+        assert_eq!(ok.len(), 3);
+        assert_eq!(
+            ok.t_dev_ns,
+            [10_000_000_000, 10_002_000_000, 10_004_000_000]
+        );
+        assert_eq!(ok.digital_out, [1, 1, 1]);
+        // No final newline is fine when the row is complete.
+        let ok2 = RtdeCsvReader::ur_rtde()
+            .read(&write(&dir, "ok2.csv", join(&good).trim_end()))
+            .unwrap();
+        assert_eq!(
+            ok2,
+            RobotStream {
+                source: ok2.source.clone(),
+                ..ok.clone()
+            }
+        );
+        // CRLF is fine too.
+        let crlf = good.join("\r\n") + "\r\n";
+        assert_eq!(
+            RtdeCsvReader::ur_rtde()
+                .read(&write(&dir, "crlf.csv", &crlf))
+                .unwrap()
+                .len(),
+            3
+        );
+
+        // Truncated last line (the file ends mid-row).
+        let mut rows = good.clone();
+        rows.push(ur_row("10.006000", 0.4)[..60].to_string());
+        let e = err_of(&rows.join("\n"));
+        assert!(e.contains(":5:") && e.contains("truncated line"), "{e}");
+
+        // Wrong column count in the middle.
+        let mut rows = good.clone();
+        rows[2] = format!("{} 9", rows[2]);
+        let e = err_of(&join(&rows));
+        assert!(
+            e.contains(":3:") && e.contains("wrong column count: 28 columns, the header has 27"),
+            "{e}"
+        );
+        let mut rows = good.clone();
+        rows[2] = rows[2][..50].to_string();
+        let e = err_of(&join(&rows));
+        assert!(e.contains(":3:") && e.contains("wrong column count"), "{e}");
+
+        // Unparsable number, named by column.
+        let mut rows = good.clone();
+        rows[3] = rows[3].replacen("0.3100000", "0.31x0000", 1);
+        let e = err_of(&join(&rows));
+        assert!(
+            e.contains(":4:") && e.contains("actual_q_1") && e.contains("`0.31x0000`"),
+            "{e}"
+        );
+        let mut rows = good.clone();
+        rows[1] = rows[1].replacen(" 0.1000000", " nan", 1);
+        let e = err_of(&join(&rows));
+        assert!(
+            e.contains(":2:") && e.contains("actual_q_0") && e.contains("non-finite"),
+            "{e}"
+        );
+        let mut rows = good.clone();
+        rows[1] = rows[1].replacen("10.000000", "10:00", 1);
+        let e = err_of(&join(&rows));
+        assert!(e.contains(":2:") && e.contains("timestamp"), "{e}");
+        let mut rows = good.clone();
+        rows[1] = rows[1].replace(" 1 7", " -1 7");
+        let e = err_of(&join(&rows));
+        assert!(
+            e.contains(":2:") && e.contains("actual_digital_output_bits"),
+            "{e}"
+        );
+
+        // Missing required column.
+        let mut rows = good.clone();
+        rows[0] = rows[0].replace("actual_q_3", "actual_qX_3");
+        let e = err_of(&join(&rows));
+        assert!(
+            e.contains(":1:") && e.contains("missing required column `actual_q_3`"),
+            "{e}"
+        );
+        let mut rows = good.clone();
+        rows[0] = rows[0].replace("timestamp", "time");
+        let e = err_of(&join(&rows));
+        assert!(e.contains("missing required column `timestamp`"), "{e}");
+        // An optional group that is partly there.
+        let mut rows = good.clone();
+        rows[0] = rows[0].replace("actual_TCP_pose_4", "actual_TCP_speed_4");
+        let e = err_of(&join(&rows));
+        assert!(e.contains("missing column `actual_TCP_pose_4`"), "{e}");
+
+        // Non-monotonic and duplicate timestamps.
+        let mut rows = good.clone();
+        rows[3] = ur_row("10.001000", 0.3);
+        let e = err_of(&join(&rows));
+        assert!(e.contains(":4:") && e.contains("goes backwards"), "{e}");
+        let mut rows = good.clone();
+        rows[3] = ur_row("10.002000", 0.3);
+        let e = err_of(&join(&rows));
+        assert!(
+            e.contains(":4:") && e.contains("duplicate timestamp"),
+            "{e}"
+        );
+
+        // Empty file, header only.
+        let e = err_of("");
+        assert!(e.contains("empty"), "{e}");
+        let hdr = RtdeCsvReader::ur_rtde()
+            .read(&write(&dir, "h.csv", UR_HEADER))
+            .unwrap();
+        assert!(hdr.is_empty());
+        // Garbage bytes never panic.
+        for junk in [
+            &b"\xff\xfe\n\x00\x01"[..],
+            b"\n\n\n",
+            b"timestamp\n1\n",
+            b" \n \n",
+        ] {
+            let p = dir.path().join("junk.csv");
+            std::fs::write(&p, junk).unwrap();
+            let _ = RtdeCsvReader::ur_rtde().read_sequential(&p);
+            let _ = RtdeCsvReader::ur_rtde().read_parallel(&p, 4);
+        }
+    }
+
+    #[test]
+    fn cross_part_time_error_has_the_right_line() {
+        // Many rows so that the parallel split puts the bad row at a part start.
+        let mut rows = vec![UR_HEADER.to_string()];
+        for k in 0..400 {
+            rows.push(ur_row(&format!("{}.000000", 100 + k), 0.1));
+        }
+        rows[201] = ur_row("100.000000", 0.1);
+        let e = err_of(&(rows.join("\n") + "\n"));
+        assert!(e.contains(":202:") && e.contains("goes backwards"), "{e}");
+    }
+
+    #[test]
+    fn libfranka_round_trip() {
+        // A libfranka logToCSV sample: header with ", " (older versions), values with ostream's
+        // 6 significant digits, integer ms time.
+        let mut header = vec!["time".to_string(), "success_rate".to_string()];
+        for g in [
+            "state.q",
+            "state.q_d",
+            "state.dq",
+            "state.dq_d",
+            "state.tau_J",
+            "state.tau_ext_hat_filtered",
+            "cmd.q_d",
+            "cmd.dq_d",
+        ] {
+            header.extend((0..7).map(|i| format!("{g}[{i}]")));
+        }
+        header.extend((0..16).map(|i| format!("cmd.O_T_EE_d[{i}]")));
+        header.extend((0..6).map(|i| format!("cmd.O_dP_EE_d[{i}]")));
+        header.extend((0..7).map(|i| format!("cmd.tau_J_d[{i}]")));
+        let rot =
+            crate::synth::kinematics::rotation_from_rotvec(&nalgebra::Vector3::new(2.5, 1.0, -0.4));
+        let m = rot.to_rotation_matrix();
+        let trans = [0.30712, -0.0123, 0.48695];
+        let mut text = header.join(", ") + "\n";
+        let mut truth = Vec::new();
+        for k in 0..5u64 {
+            let q: Vec<f64> = (0..7)
+                .map(|i| 0.1 * i as f64 + 0.001 * k as f64 - 0.25)
+                .collect();
+            let dq: Vec<f64> = (0..7).map(|i| -0.01 * i as f64).collect();
+            let tau: Vec<f64> = (0..7).map(|i| 1.5 + i as f64 + k as f64).collect();
+            let mut cells = vec![format!("{}", 1_000 + k), "1".to_string()];
+            let g = |v: &[f64]| {
+                v.iter()
+                    .map(|x| format!("{}", (x * 1e6).round() / 1e6))
+                    .collect::<Vec<_>>()
+            };
+            cells.extend(g(&q));
+            cells.extend(g(&q));
+            cells.extend(g(&dq));
+            cells.extend(g(&dq));
+            cells.extend(g(&tau));
+            cells.extend(g(&[0.0; 7]));
+            cells.extend(g(&q));
+            cells.extend(g(&dq));
+            let mut o = [0.0; 16];
+            for c in 0..3 {
+                for r in 0..3 {
+                    o[c * 4 + r] = m[(r, c)];
+                }
+                o[12 + c] = trans[c];
+            }
+            o[15] = 1.0;
+            cells.extend(o.iter().map(|x| format!("{x:.6e}")));
+            cells.extend(g(&[0.0; 6]));
+            cells.extend(g(&[0.0; 7]));
+            text += &(cells.join(",") + "\n");
+            truth.push((q, dq, tau));
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let p = write(&dir, "franka.csv", &text);
+        let s = RtdeCsvReader::new(ColumnMap::libfranka()).read(&p).unwrap();
+        assert_eq!(s.joints(), 7);
+        assert_eq!(
+            s.t_dev_ns,
+            [
+                1_000_000_000,
+                1_001_000_000,
+                1_002_000_000,
+                1_003_000_000,
+                1_004_000_000
+            ]
+        );
+        for (k, (q, dq, tau)) in truth.iter().enumerate() {
+            for i in 0..7 {
+                assert!((s.q(k)[i] - q[i]).abs() < 1e-6);
+                assert!((s.qd_rad_s[k * 7 + i] - dq[i]).abs() < 1e-6);
+                assert!((s.tau_nm[k * 7 + i] - tau[i]).abs() < 1e-6);
+            }
+            let want = rot.quaternion();
+            let got = s.tcp_rotation_wxyz[k];
+            let dot = got[0] * want.w + got[1] * want.i + got[2] * want.j + got[3] * want.k;
+            assert!((dot.abs() - 1.0).abs() < 1e-9, "{got:?}");
+            for (got_mm, want_m) in s.tcp_translation_mm[k].iter().zip(trans.iter()) {
+                assert!((got_mm - want_m * 1000.0).abs() < 1e-3);
+            }
+        }
+        assert!(s.digital_out.is_empty());
+    }
+
+    #[test]
+    fn column_map_from_toml() {
+        let text = r#"
+            delimiter = ";"
+            q = ["j1", "j2"]
+            tau = "tau_{i}"
+            digital_out = "io"
+            [time]
+            column = "t_us"
+            unit = "us"
+            [tcp]
+            layout = "position_quaternion_xyzw"
+            columns = ["x", "y", "z", "qx", "qy", "qz", "qw"]
+            unit = "mm"
+        "#;
+        let map: ColumnMap = toml::from_str(text).unwrap();
+        assert_eq!(map.delimiter.byte(), b';');
+        assert_eq!(map.time.unit, TimeUnit::Us);
+        // Round trip through TOML, and the presets too.
+        for m in [map.clone(), ColumnMap::ur_rtde(), ColumnMap::libfranka()] {
+            let back: ColumnMap = toml::from_str(&toml::to_string(&m).unwrap()).unwrap();
+            assert_eq!(back, m);
+        }
+        assert!(toml::from_str::<ColumnMap>(&text.replace("\";\"", "\";;\"")).is_err());
+        assert!(toml::from_str::<ColumnMap>(&format!("{text}\nextra = 1")).is_err());
+        assert!(ColumnMap::preset("kuka").is_err());
+
+        let csv = "t_us;j1;j2;tau_0;tau_1;x;y;z;qx;qy;qz;qw;io\n\
+                   1000001;0.5;-0.5;1;2;10;20;30;0;0;0.7071068;0.7071068;3\n\
+                   1000002.5;0.6;-0.4;1;2;11;20;30;0;0;0;-1;2\n";
+        let dir = tempfile::tempdir().unwrap();
+        let s = RtdeCsvReader::new(map)
+            .read(&write(&dir, "v.csv", csv))
+            .unwrap();
+        assert_eq!(s.t_dev_ns, [1_000_001_000, 1_000_002_500]);
+        assert_eq!(s.q_rad, [0.5, -0.5, 0.6, -0.4]);
+        assert!(s.qd_rad_s.is_empty());
+        assert_eq!(s.tau_nm, [1.0, 2.0, 1.0, 2.0]);
+        assert_eq!(s.tcp_translation_mm[1], [11.0, 20.0, 30.0]);
+        // First w ≥ 0; second sign-continuous (−1 flipped to +1 would be w = 1; dot with the
+        // first decides).
+        assert!(s.tcp_rotation_wxyz[0][0] > 0.0);
+        assert_eq!(s.digital_out, [3, 2]);
+    }
+
+    #[test]
+    fn missing_optional_groups_leave_columns_empty() {
+        let csv = "timestamp actual_q_0 actual_q_1 actual_q_2 actual_q_3 actual_q_4 actual_q_5 actual_current_0 actual_current_1 actual_current_2 actual_current_3 actual_current_4 actual_current_5\n\
+                   1.0 0 0 0 0 0 0 1 1 1 1 1 1\n";
+        let dir = tempfile::tempdir().unwrap();
+        let s = RtdeCsvReader::ur_rtde()
+            .read(&write(&dir, "q.csv", csv))
+            .unwrap();
+        assert_eq!(s.len(), 1);
+        assert!(s.tau_nm.is_empty() && s.qd_rad_s.is_empty() && s.tcp_rotation_wxyz.is_empty());
+        assert!(s.digital_out.is_empty());
+    }
+
+    /// CPU time of the calling thread, ns (Linux `schedstat`), to measure per-core speed on a
+    /// loaded machine.
+    fn thread_cpu_ns() -> Option<u64> {
+        let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+        s.split_whitespace().next()?.parse().ok()
+    }
+
+    /// `ARTHROCUT_RTDE_BENCH=/path/to/rtde.csv cargo test --release --lib rtde::tests::bench -- --nocapture`
+    #[test]
+    fn bench_throughput() {
+        let Some(p) = std::env::var_os("ARTHROCUT_RTDE_BENCH") else {
+            return;
+        };
+        let p = PathBuf::from(p);
+        let size = std::fs::metadata(&p).unwrap().len() as f64;
+        let r = RtdeCsvReader::ur_rtde();
+        let _ = r.read_sequential(&p).unwrap(); // warm the page cache
+        // Machine reference: newline count of the file in memory (memchr), thread CPU time.
+        let bytes = std::fs::read(&p).unwrap();
+        let mut ref_cpu = f64::INFINITY;
+        for _ in 0..5 {
+            let c0 = thread_cpu_ns();
+            let n = memchr::memchr_iter(b'\n', &bytes).count();
+            std::hint::black_box(n);
+            if let (Some(a), Some(b)) = (c0, thread_cpu_ns()) {
+                ref_cpu = ref_cpu.min((b - a) as f64 * 1e-9);
+            }
+        }
+        println!(
+            "machine reference: memchr newline count {:.0} MB/s per core",
+            size / 1e6 / ref_cpu
+        );
+        drop(bytes);
+        let mut best = f64::INFINITY;
+        let mut best_cpu = f64::INFINITY;
+        let mut rows = 0;
+        for _ in 0..5 {
+            let c0 = thread_cpu_ns();
+            let t0 = std::time::Instant::now();
+            rows = r.read_sequential(&p).unwrap().len();
+            best = best.min(t0.elapsed().as_secs_f64());
+            if let (Some(a), Some(b)) = (c0, thread_cpu_ns()) {
+                best_cpu = best_cpu.min((b - a) as f64 * 1e-9);
+            }
+        }
+        println!(
+            "rtde sequential: {} ({:.1} MB, {rows} rows): wall {best:.3} s = {:.0} MB/s; \
+             thread CPU {best_cpu:.3} s = {:.0} MB/s per core",
+            p.display(),
+            size / 1e6,
+            size / 1e6 / best,
+            size / 1e6 / best_cpu,
+        );
+        let parts = rayon::current_num_threads() * 2;
+        let mut best = f64::INFINITY;
+        for _ in 0..5 {
+            let t0 = std::time::Instant::now();
+            rows = r.read_parallel(&p, parts).unwrap().len();
+            best = best.min(t0.elapsed().as_secs_f64());
+        }
+        println!(
+            "rtde parallel ({} threads, {parts} parts): {rows} rows, wall {best:.3} s = {:.0} MB/s",
+            rayon::current_num_threads(),
+            size / 1e6 / best
+        );
+    }
+}
+#[cfg(test)]
+mod exp {
+    use super::*;
+    #[test]
+    fn exp_maps() {
+        let Some(p) = std::env::var_os("ARTHROCUT_RTDE_BENCH") else {
+            return;
+        };
+        let p = std::path::PathBuf::from(p);
+        let size = std::fs::metadata(&p).unwrap().len() as f64;
+        let cpu = || -> u64 {
+            std::fs::read_to_string("/proc/thread-self/schedstat")
+                .unwrap()
+                .split_whitespace()
+                .next()
+                .unwrap()
+                .parse()
+                .unwrap()
+        };
+        let mut maps = vec![];
+        let mut m = ColumnMap::ur_rtde();
+        m.joints = Some(1);
+        m.qd = None;
+        m.tau = None;
+        m.tcp = None;
+        m.digital_out = None;
+        maps.push(("t+q0", m.clone()));
+        m.joints = Some(6);
+        maps.push(("t+q", m.clone()));
+        m.qd = ColumnMap::ur_rtde().qd;
+        m.tau = ColumnMap::ur_rtde().tau;
+        maps.push(("t+q+qd+tau", m.clone()));
+        m.tcp = ColumnMap::ur_rtde().tcp;
+        maps.push(("+tcp", m.clone()));
+        maps.push(("full", ColumnMap::ur_rtde()));
+        for (name, m) in maps {
+            let r = RtdeCsvReader::new(m);
+            let mut best = f64::INFINITY;
+            for _ in 0..4 {
+                let c0 = cpu();
+                let _ = r.read_sequential(&p).unwrap();
+                best = best.min((cpu() - c0) as f64 * 1e-9);
+            }
+            println!("exp {name}: {:.0} MB/s", size / 1e6 / best);
+        }
+        // Number parsing alone: every numeric cell of the first 50 MB.
+        let bytes = std::fs::read(&p).unwrap();
+        let body = &bytes[memchr::memchr(b'\n', &bytes).unwrap() + 1
+            ..memchr::memrchr(b'\n', &bytes[..50_000_000]).unwrap()];
+        let mut cells: Vec<&[u8]> = Vec::new();
+        for line in body.split(|&b| b == b'\n') {
+            for (k, c) in line.split(|&b| b == b' ').enumerate() {
+                if k > 0 && k < 37 {
+                    cells.push(c);
+                }
+            }
+        }
+        let total: usize = cells.iter().map(|c| c.len() + 1).sum();
+        let mut best = f64::INFINITY;
+        let mut best2 = f64::INFINITY;
+        for _ in 0..4 {
+            let c0 = cpu();
+            let mut acc = 0.0;
+            for c in &cells {
+                acc += fast_float2::parse::<f64, _>(c).unwrap();
+            }
+            std::hint::black_box(acc);
+            best = best.min((cpu() - c0) as f64 * 1e-9);
+            let c0 = cpu();
+            let mut acc = 0.0;
+            for c in &cells {
+                acc += fast_f64(c, 0).unwrap().0;
+            }
+            std::hint::black_box(acc);
+            best2 = best2.min((cpu() - c0) as f64 * 1e-9);
+        }
+        println!(
+            "exp numbers: {} cells, {:.1} MB: fast_float2 {:.0} MB/s ({:.1} ns/cell), fast_f64 {:.0} MB/s ({:.1} ns/cell)",
+            cells.len(),
+            total as f64 / 1e6,
+            total as f64 / 1e6 / best,
+            best * 1e9 / cells.len() as f64,
+            total as f64 / 1e6 / best2,
+            best2 * 1e9 / cells.len() as f64
+        );
+    }
+}

@@ -1,0 +1,162 @@
+//! The ROS 2 MCAP robot reader against writers it shares no code with: bags written by the
+//! Python `rosbags` package (`tests/python/write_rosbags_mcap.py`), and the RTDE CSV of the
+//! same robot stream in the committed fixture.
+
+mod common;
+
+use std::path::Path;
+use std::process::Command;
+
+use arthrocut::ingest::case::McapTopics;
+use arthrocut::ingest::case_streams::{Case, read_streams};
+use arthrocut::ingest::mcap_robot::McapRobotReader;
+use arthrocut::ingest::stream::{StreamReader, TimeSource};
+use common::*;
+use serde::Deserialize;
+
+#[derive(Deserialize)]
+struct Expected {
+    t_ns: Vec<i64>,
+    joint_names: Vec<String>,
+    q: Vec<Vec<f64>>,
+    qd: Vec<Vec<f64>>,
+    tau: Vec<Vec<f64>>,
+    tcp_mm: Vec<[f64; 3]>,
+    tcp_wxyz: Vec<[f64; 4]>,
+}
+
+fn write_bag(dir: &Path, variant: &str) -> Expected {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/write_rosbags_mcap.py");
+    let out = Command::new(python())
+        .arg(script)
+        .arg(dir)
+        .arg(variant)
+        .output()
+        .expect("python runs");
+    assert!(
+        out.status.success(),
+        "rosbags writer failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&std::fs::read(dir.join("expected.json")).unwrap()).unwrap()
+}
+
+fn max_abs(a: impl IntoIterator<Item = f64>, b: impl IntoIterator<Item = f64>) -> f64 {
+    a.into_iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
+
+/// Equal element for element up to 2 ulp (serde_json's float parsing is not exactly
+/// round-trip), reporting the first difference rather than both vectors.
+fn same_bits(what: &str, got: &[f64], want: &[f64]) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    let close = |a: f64, b: f64| (a - b).abs() <= 2.0 * f64::EPSILON * b.abs().max(1e-300);
+    if let Some(k) = (0..got.len()).find(|&k| !close(got[k], want[k])) {
+        panic!(
+            "{what}[{k}] (sample {}, joint {}): got {}, want {}",
+            k / 6,
+            k % 6,
+            got[k],
+            want[k]
+        );
+    }
+}
+
+fn check_against(variant: &str, tcp_pose: &str, tcp_frame: Option<&str>) {
+    let tmp = tempdir();
+    let want = write_bag(tmp.path(), variant);
+    let reader = McapRobotReader::new(McapTopics {
+        joint_states: "/joint_states".into(),
+        tcp_pose: tcp_pose.into(),
+        tcp_frame: tcp_frame.map(str::to_string),
+    });
+    let (got, report) = reader
+        .read_with_report(&tmp.path().join("bag/bag.mcap"))
+        .unwrap();
+
+    assert_eq!(got.time_source, Some(TimeSource::HeaderStamp));
+    assert_eq!(got.joint_names, want.joint_names);
+    assert_eq!(got.t_dev_ns, want.t_ns, "header stamps, exactly");
+    assert_eq!(report.joint_messages, want.t_ns.len());
+    assert_eq!(report.tcp_matched, want.t_ns.len());
+    // CDR carries the float64s bit for bit, and the joint order is undone per message.
+    same_bits("q", &got.q_rad, &want.q.concat());
+    same_bits("qd", &got.qd_rad_s, &want.qd.concat());
+    same_bits("tau", &got.tau_nm, &want.tau.concat());
+    let dp = max_abs(
+        got.tcp_translation_mm.iter().flatten().copied(),
+        want.tcp_mm.iter().flatten().copied(),
+    );
+    let dq = max_abs(
+        got.tcp_rotation_wxyz.iter().flatten().copied(),
+        want.tcp_wxyz.iter().flatten().copied(),
+    );
+    eprintln!(
+        "{variant}: {} samples; TCP worst |Δp| {dp:.2e} mm, |Δq| {dq:.2e}",
+        got.len()
+    );
+    assert!(dp < 1e-9, "TCP position off by {dp} mm");
+    assert!(dq < 1e-12, "TCP rotation off by {dq}");
+}
+
+#[test]
+fn reads_a_rosbags_bag_with_tf() {
+    check_against("tf", "/tf", Some("tool0"));
+}
+
+#[test]
+fn reads_a_rosbags_bag_with_pose_stamped() {
+    check_against("pose", "/tcp_pose", None);
+}
+
+#[test]
+fn a_tf_topic_with_several_transforms_needs_the_tcp_frame() {
+    let tmp = tempdir();
+    write_bag(tmp.path(), "tf");
+    let reader = McapRobotReader::new(McapTopics {
+        joint_states: "/joint_states".into(),
+        tcp_pose: "/tf".into(),
+        tcp_frame: None,
+    });
+    let e = reader
+        .read(&tmp.path().join("bag/bag.mcap"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("bag.mcap") && e.contains("tcp_frame"), "{e}");
+}
+
+#[test]
+fn rtde_csv_and_mcap_give_the_same_robot_samples() {
+    let s = read_streams(&Case::open(&fixture()).unwrap()).unwrap();
+    let csv = s.robot.as_ref().unwrap();
+    let mcap = s.robot_mcap.as_ref().unwrap();
+    assert_eq!(
+        mcap.t_dev_ns, csv.t_dev_ns,
+        "same controller cycles, same device stamps"
+    );
+    assert_eq!(mcap.joints(), csv.joints());
+    // The CSV prints 7 decimals: values agree to its rounding (½·10⁻⁷), TCP metres → mm.
+    let dq = max_abs(mcap.q_rad.iter().copied(), csv.q_rad.iter().copied());
+    let dqd = max_abs(mcap.qd_rad_s.iter().copied(), csv.qd_rad_s.iter().copied());
+    let dtau = max_abs(mcap.tau_nm.iter().copied(), csv.tau_nm.iter().copied());
+    let dp = max_abs(
+        mcap.tcp_translation_mm.iter().flatten().copied(),
+        csv.tcp_translation_mm.iter().flatten().copied(),
+    );
+    let drot = max_abs(
+        mcap.tcp_rotation_wxyz.iter().flatten().copied(),
+        csv.tcp_rotation_wxyz.iter().flatten().copied(),
+    );
+    eprintln!(
+        "{} samples: |Δq| {dq:.1e} rad, |Δq̇| {dqd:.1e} rad/s, |Δτ| {dtau:.1e} N·m, |Δp| {dp:.1e} mm, |Δquat| {drot:.1e}",
+        csv.len()
+    );
+    assert!(
+        dq <= 5.1e-8 && dqd <= 5.1e-8 && dtau <= 5.1e-8,
+        "{dq} {dqd} {dtau}"
+    );
+    assert!(dp <= 5.1e-5, "{dp}");
+    assert!(drot < 1e-6, "{drot}");
+}
