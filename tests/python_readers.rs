@@ -56,3 +56,30 @@ fn independent_readers_accept_a_small_case() {
 fn independent_readers_accept_the_noise_free_variant() {
     check(noise_free_case());
 }
+
+/// `arthrocut volume` output read by nibabel equals pydicom's own read of the DICOM series,
+/// and nibabel's read of the NIfTI source (`tests/python/check_volume.py`).
+fn check_volume(src: &Path, flag: &str, out_name: &str) {
+    let dir = tempdir();
+    let out = dir.path().join(out_name);
+    let r = arthrocut(&["volume", src.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(r.ok, "{}", r.stderr);
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let res = Command::new(python())
+        .arg(root.join("tests/python/check_volume.py"))
+        .arg(&out)
+        .arg(flag)
+        .arg(src)
+        .output()
+        .expect("python runs");
+    let text = String::from_utf8_lossy(&res.stdout);
+    eprintln!("{text}");
+    assert!(res.status.success(), "{text}{}", String::from_utf8_lossy(&res.stderr));
+}
+
+#[test]
+fn pydicom_and_nibabel_agree_with_the_volume_command() {
+    check_volume(&fixture().join("imaging/ct_dicom"), "--dicom", "ct.nii.gz");
+    check_volume(&fixture().join("imaging/ct.nii.gz"), "--nifti", "ct_from_nifti.nii");
+    check_volume(&fixture().join("imaging/mr.nii.gz"), "--nifti", "mr.nii.gz");
+}

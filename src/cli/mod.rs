@@ -53,6 +53,24 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Read a DICOM series folder or a NIfTI file as the pipeline does and write it as
+    /// NIfTI-1 float32 (sform and qform set, RAS): check what arthrocut saw.
+    Volume {
+        /// DICOM folder (searched recursively) or `.nii` / `.nii.gz` file.
+        src: PathBuf,
+        /// Output `.nii` or `.nii.gz`.
+        #[arg(long)]
+        out: PathBuf,
+        /// SeriesInstanceUID to read when the folder holds several series.
+        #[arg(long)]
+        series: Option<String>,
+        /// Read series with missing slices or non-uniform spacing (with the median step).
+        #[arg(long)]
+        allow_irregular_spacing: bool,
+        /// Print the summary as JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Measure reader throughput on a case (use a `bench` profile case).
     Bench {
         /// Case folder.
@@ -66,6 +84,20 @@ pub enum Command {
         /// Working folder; the case goes to `<DIR>/case`.
         #[arg(long, default_value = "arthrocut-demo")]
         dir: PathBuf,
+    },
+    /// De-identify the DICOM files of a folder (PS3.15 Annex E Basic Profile) into another.
+    Deid {
+        /// Input folder, scanned recursively.
+        in_dir: PathBuf,
+        /// Output folder (created; must neither lie inside the input nor contain it).
+        out_dir: PathBuf,
+        /// File of at least 32 secret bytes keying the UID mapping; without it the key is
+        /// read from the environment variable ARTHROCUT_DEID_KEY.
+        #[arg(long)]
+        key_file: Option<PathBuf>,
+        /// Written into PatientName and PatientID (else both are left empty).
+        #[arg(long)]
+        pseudonym: Option<String>,
     },
 }
 
@@ -105,10 +137,77 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             print_summary(&report, start.elapsed().as_secs_f64());
             Ok(())
         }
+        Command::Volume { src, out, series, allow_irregular_spacing, json } => {
+            let reader = crate::ingest::dicom::DicomSeriesReader {
+                series_uid: series,
+                allow_irregular_spacing,
+                ..Default::default()
+            };
+            let v = crate::ingest::preop::read_volume(&src, &reader)?;
+            v.write_nifti(&out)?;
+            let summary = v.summary();
+            if json {
+                println!("{}", serde_json::to_string_pretty(&summary)?);
+            } else {
+                print!("{summary}");
+                println!("wrote {}", out.display());
+            }
+            Ok(())
+        }
         Command::Demo { dir } => demo(dir),
         Command::Inspect { case, json } => inspect(&case, json),
         Command::Bench { case, repeat } => bench(&case, repeat),
+        Command::Deid {
+            in_dir,
+            out_dir,
+            key_file,
+            pseudonym,
+        } => deid(&in_dir, &out_dir, key_file.as_deref(), pseudonym),
     }
+}
+
+fn deid(
+    in_dir: &std::path::Path,
+    out_dir: &std::path::Path,
+    key_file: Option<&std::path::Path>,
+    pseudonym: Option<String>,
+) -> anyhow::Result<()> {
+    use crate::ingest::deid::{DeidKey, DeidOptions, deid_folder};
+    let opts = DeidOptions {
+        key: DeidKey::resolve(key_file)?,
+        patient_pseudonym: pseudonym,
+    };
+    let start = Instant::now();
+    let s = deid_folder(in_dir, out_dir, &opts)?;
+    for e in &s.refused {
+        eprintln!("arthrocut: refused: {e}");
+    }
+    let c = &s.counts;
+    println!(
+        "de-identified {} DICOM files into {} in {:.1} s; skipped {} non-DICOM and {} DICOMDIR; \
+         refused {}",
+        s.written.len(),
+        out_dir.display(),
+        start.elapsed().as_secs_f64(),
+        s.skipped_non_dicom,
+        s.skipped_dicomdir,
+        s.refused.len()
+    );
+    println!(
+        "  attributes: {} removed, {} emptied, {} dummy, {} private removed, {} free-text \
+         emptied, {} unknown-VR removed; {} UIDs replaced",
+        c.removed,
+        c.emptied,
+        c.dummied,
+        c.private_removed,
+        c.free_text_emptied,
+        c.unknown_removed,
+        c.uids_replaced
+    );
+    if !s.refused.is_empty() {
+        anyhow::bail!("{} file(s) refused; see above", s.refused.len());
+    }
+    Ok(())
 }
 
 fn demo(dir: PathBuf) -> anyhow::Result<()> {
@@ -148,12 +247,16 @@ fn demo(dir: PathBuf) -> anyhow::Result<()> {
 
 fn inspect(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
     let case = Case::open(dir)?;
+    let preop = crate::ingest::preop::read_preop(&case, &Default::default())?;
     let streams = read_streams(&case)?;
     let stats = streams.stats();
+    let volumes: Vec<_> = std::iter::once(&preop.ct).chain(preop.mr.as_ref()).map(|v| v.summary()).collect();
     if json {
         let v = serde_json::json!({
             "case_id": case.manifest.case_id,
             "knee_side": case.manifest.knee_side,
+            "volumes": volumes,
+            "mr": preop.mr_status,
             "tracking_format": streams.tracking_format,
             "streams": stats,
         });
@@ -166,6 +269,10 @@ fn inspect(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
         case.manifest.knee_side,
         dir.display()
     );
+    for v in &volumes {
+        print!("{v}");
+    }
+    println!("MR: {:?}; plan: {} planes, {} landmarks inside the CT", preop.mr_status, preop.plan.planes.len(), preop.plan.landmarks.len());
     println!(
         "{:<32} {:>8} {:>9} {:>9} {:>11} {:>5} {:>5}  statuses / notes",
         "stream", "samples", "span s", "rate Hz", "jitter p95", "gaps", "dup/back"

@@ -6,8 +6,13 @@
 pub mod case;
 pub mod case_streams;
 pub mod console;
+pub mod deid;
+pub mod dicom;
 pub mod mcap_robot;
+pub mod volume;
 pub mod ndi;
+pub mod nifti;
+pub mod preop;
 pub mod plus;
 pub mod rgbd;
 pub mod rtde;

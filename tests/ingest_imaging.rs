@@ -1,0 +1,119 @@
+//! Preoperative imaging against ground truth and against itself: the fixture CT read from
+//! its DICOM series and from its NIfTI export, the MR, the validated plan and registration,
+//! and each refusal of a malformed plan or registration.
+
+mod common;
+
+use std::fs;
+use std::path::Path;
+
+use arthrocut::ingest::case_streams::Case;
+use arthrocut::ingest::dicom::{DicomSeriesReader, read_dicom_series};
+use arthrocut::ingest::nifti::read_nifti;
+use arthrocut::ingest::preop::{MrStatus, PreopOptions, read_preop};
+use arthrocut::ingest::volume::{Modality, VolumeFormat, VolumeLimits};
+use arthrocut::synth;
+use common::*;
+use serde_json::Value;
+
+fn worst_affine_difference(a: &nalgebra::Matrix4<f64>, b: &[[f64; 4]; 4]) -> f64 {
+    (0..4).flat_map(|r| (0..4).map(move |c| (r, c))).map(|(r, c)| (a[(r, c)] - b[r][c]).abs()).fold(0.0, f64::max)
+}
+
+#[test]
+fn dicom_and_nifti_give_the_same_ct_and_both_match_truth() {
+    let truth = synth::read_truth(&fixture()).unwrap();
+    let dicom = read_dicom_series(&fixture().join("imaging/ct_dicom"), &DicomSeriesReader::default()).unwrap();
+    let nifti = read_nifti(&fixture().join("imaging/ct.nii.gz"), &VolumeLimits::default()).unwrap();
+    assert_eq!(dicom.provenance.format, VolumeFormat::Dicom);
+    assert!(matches!(nifti.provenance.format, VolumeFormat::Nifti1));
+    assert_eq!(dicom.dims(), truth.ct.dims);
+    assert_eq!(nifti.dims(), truth.ct.dims);
+    let d_dicom = worst_affine_difference(dicom.lps_from_index(), &truth.ct.lps_from_index);
+    let d_nifti = worst_affine_difference(nifti.lps_from_index(), &truth.ct.lps_from_index);
+    eprintln!("CT affine vs truth: DICOM {d_dicom:.2e} mm, NIfTI {d_nifti:.2e} mm");
+    assert!(d_dicom < 1e-4 && d_nifti < 1e-4, "{d_dicom} {d_nifti}");
+    let differing = dicom.voxels.iter().zip(&nifti.voxels).filter(|(a, b)| a != b).count();
+    assert_eq!(differing, 0, "voxels differ between the DICOM and NIfTI reads");
+    let (lo, hi) = dicom.value_range().unwrap();
+    eprintln!("CT: {:?} voxels, HU {lo}..{hi}", dicom.dims());
+    assert!(lo >= -1024.0 && hi >= 1000.0, "bone should reach ≥ 1000 HU: {lo}..{hi}");
+
+    let mr = read_nifti(&fixture().join("imaging/mr.nii.gz"), &VolumeLimits::default()).unwrap();
+    let d_mr = worst_affine_difference(mr.lps_from_index(), &truth.mr.lps_from_index);
+    eprintln!("MR affine vs truth: {d_mr:.2e} mm");
+    assert_eq!(mr.dims(), truth.mr.dims);
+    assert!(d_mr < 1e-4, "{d_mr}");
+}
+
+#[test]
+fn the_fixture_preop_validates_with_a_registered_mr() {
+    let case = Case::open(&fixture()).unwrap();
+    let p = read_preop(&case, &PreopOptions::default()).unwrap();
+    assert_eq!(p.ct.modality, Modality::Ct);
+    assert_eq!(p.mr.as_ref().unwrap().modality, Modality::Mr);
+    assert_eq!(p.mr_status, MrStatus::Registered);
+    assert_eq!(p.plan.planes.len(), 6);
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    fs::create_dir_all(to).unwrap();
+    for e in fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let dst = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &dst);
+        } else {
+            fs::copy(e.path(), dst).unwrap();
+        }
+    }
+}
+
+fn edit_json(path: &Path, f: impl FnOnce(&mut Value)) {
+    let mut v: Value = serde_json::from_slice(&fs::read(path).unwrap()).unwrap();
+    f(&mut v);
+    fs::write(path, serde_json::to_vec_pretty(&v).unwrap()).unwrap();
+}
+
+#[test]
+fn malformed_plans_and_registrations_are_refused_with_file_and_reason() {
+    type Edit = fn(&mut Value);
+    let plan_cases: &[(&str, Edit, &[&str])] = &[
+        ("non-unit normal", |v| v["planes"][0]["normal"][0] = Value::from(0.9), &["normal", "not 1"]),
+        ("a plane missing", |v| { v["planes"].as_array_mut().unwrap().pop(); }, &["exactly once"]),
+        ("landmark outside the CT", |v| {
+            let (_, l) = v["landmarks"].as_object_mut().unwrap().iter_mut().next().unwrap();
+            l["position_mm"][0] = Value::from(5000.0);
+        }, &["lies outside the CT volume"]),
+        ("entry point off the plane", |v| {
+            let x = v["planes"][1]["entry_mm"][2].as_f64().unwrap();
+            v["planes"][1]["entry_mm"][2] = Value::from(x + 2.0);
+        }, &["off the plane"]),
+    ];
+    let reg_cases: &[(&str, Edit, &[&str])] = &[
+        ("reflection", |v| {
+            for c in 0..4 {
+                let x = v["femur_marker_from_ct"]["matrix"][0][c].as_f64().unwrap();
+                v["femur_marker_from_ct"]["matrix"][0][c] = Value::from(-x);
+            }
+        }, &["femur_marker_from_ct", "determinant"]),
+        ("scaled rotation", |v| {
+            let x = v["ct_from_mr"]["matrix"][1][1].as_f64().unwrap();
+            v["ct_from_mr"]["matrix"][1][1] = Value::from(x * 1.01);
+        }, &["ct_from_mr", "orthonormal"]),
+    ];
+    let tmp = tempdir();
+    for (k, (file, cases)) in [("plan.json", plan_cases), ("registration.json", reg_cases)].iter().enumerate() {
+        for (j, (name, edit, expect)) in cases.iter().enumerate() {
+            let dir = tmp.path().join(format!("c{k}{j}"));
+            copy_dir(&fixture(), &dir);
+            edit_json(&dir.join(file), *edit);
+            let e = read_preop(&Case::open(&dir).unwrap(), &PreopOptions::default()).unwrap_err().to_string();
+            eprintln!("{name:<28} → {e}");
+            assert!(e.contains(file), "{name}: {e}");
+            for s in *expect {
+                assert!(e.contains(s), "{name}: {e}");
+            }
+        }
+    }
+}
