@@ -117,3 +117,64 @@ fn malformed_plans_and_registrations_are_refused_with_file_and_reason() {
         }
     }
 }
+
+#[test]
+fn deid_command_leaves_no_identifier_and_the_same_volume() {
+    use dicom_dictionary_std::tags;
+    let tmp = tempdir();
+    let key = tmp.path().join("key");
+    fs::write(&key, [0x5au8; 48]).unwrap();
+    let src = fixture().join("imaging/ct_dicom");
+    let out = tmp.path().join("deid");
+    let r = arthrocut(&["deid", src.to_str().unwrap(), out.to_str().unwrap(), "--key-file", key.to_str().unwrap()]);
+    assert!(r.ok, "{}", r.stderr);
+
+    // Identifying values of the input, read with dicom-object.
+    let first = fs::read_dir(&src).unwrap().next().unwrap().unwrap().path();
+    let obj = dicom_object::open_file(&first).unwrap();
+    let mut secrets = Vec::new();
+    for tag in [
+        tags::PATIENT_NAME,
+        tags::PATIENT_ID,
+        tags::PATIENT_BIRTH_DATE,
+        tags::ACCESSION_NUMBER,
+        tags::INSTITUTION_NAME,
+        tags::REFERRING_PHYSICIAN_NAME,
+        tags::STUDY_INSTANCE_UID,
+        tags::SERIES_INSTANCE_UID,
+        tags::FRAME_OF_REFERENCE_UID,
+        tags::STUDY_DATE,
+    ] {
+        if let Ok(e) = obj.element(tag) {
+            let v = e.to_str().unwrap().trim_end_matches('\0').trim().to_string();
+            if v.len() >= 4 {
+                secrets.push(v.clone());
+                secrets.extend(v.split('^').filter(|p| p.len() >= 4).map(str::to_string));
+            }
+        }
+    }
+    assert!(secrets.len() >= 8, "the fixture should carry a synthetic identity: {secrets:?}");
+    let mut files = Vec::new();
+    let mut stack = vec![out.clone()];
+    while let Some(d) = stack.pop() {
+        for e in fs::read_dir(d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() { stack.push(p) } else { files.push(p) }
+        }
+    }
+    assert_eq!(files.len(), 56);
+    for f in &files {
+        let bytes = fs::read(f).unwrap();
+        let path_text = f.to_string_lossy();
+        for s in &secrets {
+            let found = bytes.windows(s.len()).any(|w| w == s.as_bytes()) || path_text.contains(s.as_str());
+            assert!(!found, "{s:?} survives in {}", f.display());
+        }
+    }
+    let a = read_dicom_series(&src, &DicomSeriesReader::default()).unwrap();
+    let b = read_dicom_series(&out, &DicomSeriesReader::default()).unwrap();
+    assert_eq!(a.geometry, b.geometry);
+    assert!(a.voxels == b.voxels, "pixels changed");
+    assert_ne!(a.provenance.series_uid, b.provenance.series_uid);
+    eprintln!("deid: {} files, {} identifying values checked absent, volume unchanged", files.len(), secrets.len());
+}

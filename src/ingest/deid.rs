@@ -27,9 +27,8 @@
 //! patient's identity, which no header rule removes.
 //!
 //! [`deid_folder`] applies [`deid_object`] to every DICOM file of a folder tree (found by
-//! the `DICM` magic, not by name), writes each under the mirrored relative folder as
-//! `<new SOP Instance UID>.dcm` (file names can hold PHI) through a temporary file and a
-//! rename, and reports skipped and refused files without stopping.
+//! the `DICM` magic, not by name), writes each as `<new SeriesInstanceUID>/<new SOP Instance UID>.dcm` (input folder
+//! and file names can hold PHI, so neither is copied) through a temporary file and a rename, and reports skipped and refused files without stopping.
 
 use std::collections::HashMap;
 use std::ffi::OsString;
@@ -915,8 +914,9 @@ enum Outcome {
 
 /// De-identifies every DICOM file under `in_dir` (recursively) into `out_dir`.
 ///
-/// Each output goes to the input's relative folder under `out_dir`, named
-/// `<new SOP Instance UID>.dcm`, written to a temporary file in that folder and renamed.
+/// Each output goes to `out_dir/<new SeriesInstanceUID>/<new SOP Instance UID>.dcm` (input
+/// folder and file names can hold PHI, so neither is copied), written to a temporary file in
+/// that folder and renamed.
 /// Files are processed in parallel. A file that cannot be read or is refused (see
 /// [`deid_object`], and two inputs with the same SOP Instance UID) is reported in
 /// [`DeidSummary::refused`] and the others go on. Fails before writing anything when the
@@ -945,7 +945,7 @@ pub fn deid_folder(in_dir: &Path, out_dir: &Path, opts: &DeidOptions) -> Result<
     let claimed: Mutex<HashMap<PathBuf, PathBuf>> = Mutex::new(HashMap::new());
     let outcomes: Vec<Outcome> = files
         .par_iter()
-        .map(|path| deid_file(path, in_dir, out_dir, opts, &claimed))
+        .map(|path| deid_file(path, out_dir, opts, &claimed))
         .collect();
     let mut summary = DeidSummary::default();
     for o in outcomes {
@@ -964,7 +964,6 @@ pub fn deid_folder(in_dir: &Path, out_dir: &Path, opts: &DeidOptions) -> Result<
 
 fn deid_file(
     path: &Path,
-    in_dir: &Path,
     out_dir: &Path,
     opts: &DeidOptions,
     claimed: &Mutex<HashMap<PathBuf, PathBuf>>,
@@ -985,12 +984,17 @@ fn deid_file(
         Ok(r) => r,
         Err(e) => return Outcome::Refused(e),
     };
-    let rel_dir = path
-        .parent()
-        .and_then(|p| p.strip_prefix(in_dir).ok())
-        .unwrap_or(Path::new(""));
+    // Folder names are as likely to hold PHI as file names (`MUSTERMANN_ERIKA/CT/`): the
+    // output is grouped by the new SeriesInstanceUID instead of mirroring the input folders.
+    let series = obj
+        .element_opt(tags::SERIES_INSTANCE_UID)
+        .ok()
+        .flatten()
+        .and_then(|e| e.to_str().ok().map(|s| s.trim_end_matches('\0').trim().to_string()))
+        .filter(|s| !s.is_empty())
+        .unwrap_or_else(|| "no-series".to_string());
     let out = out_dir
-        .join(rel_dir)
+        .join(series)
         .join(format!("{}.dcm", report.sop_instance_uid));
     {
         let mut claimed = claimed.lock().unwrap_or_else(|p| p.into_inner());
@@ -1484,8 +1488,9 @@ mod tests {
         let mut seen_sops = std::collections::HashSet::new();
         let (mut study, mut series, mut frame) = (None, None, None);
         for (input, written) in inputs.iter().zip(&summary.written) {
+            // Grouped by the new series UID; the input folder name ("ct") is not copied.
             assert!(
-                written.starts_with(out_dir.join("ct")),
+                written.parent().unwrap().parent() == Some(out_dir.as_path()),
                 "{}",
                 written.display()
             );

@@ -211,8 +211,8 @@ fn first_item(obj: &InMemDicomObject, seq: Tag) -> Option<&InMemDicomObject> {
     elem(obj, seq).and_then(|e| e.items()).and_then(|items| items.first())
 }
 
-/// Looks `tag` up in `obj`, else in the first item of `seq` within a functional group item.
-fn in_group<'a>(group: Option<&'a InMemDicomObject>, seq: Tag) -> Option<&'a InMemDicomObject> {
+/// The first item of sequence `seq` (e.g. PlanePositionSequence) in a functional group item.
+fn in_group(group: Option<&InMemDicomObject>, seq: Tag) -> Option<&InMemDicomObject> {
     group.and_then(|g| first_item(g, seq))
 }
 

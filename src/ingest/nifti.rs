@@ -343,6 +343,20 @@ fn open(path: &Path) -> Result<Opened> {
     })
 }
 
+/// A read failure: for gzip a corrupt stream (a data error, named with the part being read),
+/// otherwise the operating system's I/O error.
+fn stream_error(path: &Path, gzip: bool, part: &str, e: std::io::Error) -> Error {
+    if gzip {
+        Error::at_record(
+            path,
+            part,
+            format!("gzip stream: {e} (corrupt or truncated file)"),
+        )
+    } else {
+        Error::io(path, e)
+    }
+}
+
 fn stream_name(gzip: bool) -> &'static str {
     if gzip {
         "the decompressed gzip stream"
@@ -354,7 +368,7 @@ fn stream_name(gzip: bool) -> &'static str {
 /// Reads and parses the header from the start of the (decompressed) stream.
 fn parse_header(path: &Path, reader: &mut impl Read, gzip: bool) -> Result<NiftiHeader> {
     let mut buf = vec![0u8; 540];
-    let n = fill(reader, &mut buf[..4]).at(path)?;
+    let n = fill(reader, &mut buf[..4]).map_err(|e| stream_error(path, gzip, "header", e))?;
     if n < 4 {
         return Err(Error::at_record(
             path,
@@ -384,7 +398,7 @@ fn parse_header(path: &Path, reader: &mut impl Read, gzip: bool) -> Result<Nifti
         }
     };
     let len = version.header_len_bytes() as usize;
-    let got = fill(reader, &mut buf[4..len]).at(path)?;
+    let got = fill(reader, &mut buf[4..len]).map_err(|e| stream_error(path, gzip, "header", e))?;
     if 4 + got < len {
         return Err(Error::at_record(
             path,
@@ -934,7 +948,8 @@ pub fn read_nifti(path: &Path, limits: &VolumeLimits) -> Result<Volume> {
 
     let header_len = h.version.header_len_bytes();
     let skip = l.vox_offset_bytes - header_len;
-    let skipped = std::io::copy(&mut (&mut reader).take(skip), &mut std::io::sink()).at(path)?;
+    let skipped = std::io::copy(&mut (&mut reader).take(skip), &mut std::io::sink())
+        .map_err(|e| stream_error(path, h.gzip, "header extensions", e))?;
     if skipped < skip {
         return Err(short_stream(path, &h, &l, header_len + skipped));
     }
@@ -949,7 +964,8 @@ pub fn read_nifti(path: &Path, limits: &VolumeLimits) -> Result<Volume> {
     let mut buf = vec![0u8; CHUNK_VOXELS.min(nvox) * bpv];
     while voxels.len() < nvox {
         let want = (nvox - voxels.len()).min(CHUNK_VOXELS);
-        let got = fill(&mut data, &mut buf[..want * bpv]).at(path)?;
+        let got = fill(&mut data, &mut buf[..want * bpv])
+            .map_err(|e| stream_error(path, h.gzip, "voxel data", e))?;
         if got < want * bpv {
             let found = l.vox_offset_bytes + (voxels.len() * bpv + got) as u64;
             return Err(short_stream(path, &h, &l, found));
@@ -969,14 +985,9 @@ pub fn read_nifti(path: &Path, limits: &VolumeLimits) -> Result<Volume> {
 
     // Bytes after the voxel block are not part of the volume. For gzip, reading a bounded
     // amount further reaches the end of the stream, where the decoder verifies the CRC-32.
-    let mut trailing = (&mut reader).take(0);
-    let extra = std::io::copy(&mut trailing, &mut std::io::sink()).map_err(|e| {
-        Error::at_record(
-            path,
-            "gzip stream after the voxel data",
-            format!("{e} (corrupt or truncated file)"),
-        )
-    })?;
+    let mut trailing = (&mut reader).take(MAX_TRAILING_BYTES + 1);
+    let extra = std::io::copy(&mut trailing, &mut std::io::sink())
+        .map_err(|e| stream_error(path, h.gzip, "data after the voxels", e))?;
     if extra > MAX_TRAILING_BYTES {
         warnings.push(format!(
             "more than {MAX_TRAILING_BYTES} bytes follow the voxel data: ignored{}",
@@ -1703,17 +1714,19 @@ mod tests {
             let path = tmp.path().join("cut.nii");
             for n in 0..bytes.len() {
                 std::fs::write(&path, &bytes[..n]).unwrap();
-                assert!(read(&path).is_err(), "{version:?} cut at {n} was accepted");
+                let msg = read(&path).expect_err("cut file accepted").to_string();
+                assert!(msg.contains(&path.display().to_string()), "{msg}");
             }
             let mut e = GzEncoder::new(Vec::new(), Compression::fast());
             e.write_all(&bytes).unwrap();
             let gz = e.finish().unwrap();
             for n in 0..gz.len() {
                 std::fs::write(&path, &gz[..n]).unwrap();
-                assert!(
-                    read(&path).is_err(),
-                    "{version:?} gzip cut at {n} was accepted"
-                );
+                let msg = read(&path).expect_err("gzip cut accepted").to_string();
+                assert!(msg.contains(&path.display().to_string()), "{msg}");
+                if n == gz.len() / 2 {
+                    eprintln!("{version:?} gzip cut at {n}/{}: {msg}", gz.len());
+                }
             }
             std::fs::write(&path, &gz).unwrap();
             assert_eq!(read(&path).unwrap().at(1, 2, 3), 23.0);
@@ -1723,7 +1736,7 @@ mod tests {
             bad[crc_at] ^= 0xff;
             std::fs::write(&path, &bad).unwrap();
             let msg = read(&path).unwrap_err().to_string();
-            assert!(msg.contains("gzip stream after the voxel data"), "{msg}");
+            assert!(msg.contains("data after the voxels: gzip stream"), "{msg}");
         }
     }
 
