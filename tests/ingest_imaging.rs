@@ -17,14 +17,25 @@ use common::*;
 use serde_json::Value;
 
 fn worst_affine_difference(a: &nalgebra::Matrix4<f64>, b: &[[f64; 4]; 4]) -> f64 {
-    (0..4).flat_map(|r| (0..4).map(move |c| (r, c))).map(|(r, c)| (a[(r, c)] - b[r][c]).abs()).fold(0.0, f64::max)
+    (0..4)
+        .flat_map(|r| (0..4).map(move |c| (r, c)))
+        .map(|(r, c)| (a[(r, c)] - b[r][c]).abs())
+        .fold(0.0, f64::max)
 }
 
 #[test]
 fn dicom_and_nifti_give_the_same_ct_and_both_match_truth() {
     let truth = synth::read_truth(&fixture()).unwrap();
-    let dicom = read_dicom_series(&fixture().join("imaging/ct_dicom"), &DicomSeriesReader::default()).unwrap();
-    let nifti = read_nifti(&fixture().join("imaging/ct.nii.gz"), &VolumeLimits::default()).unwrap();
+    let dicom = read_dicom_series(
+        &fixture().join("imaging/ct_dicom"),
+        &DicomSeriesReader::default(),
+    )
+    .unwrap();
+    let nifti = read_nifti(
+        &fixture().join("imaging/ct.nii.gz"),
+        &VolumeLimits::default(),
+    )
+    .unwrap();
     assert_eq!(dicom.provenance.format, VolumeFormat::Dicom);
     assert!(matches!(nifti.provenance.format, VolumeFormat::Nifti1));
     assert_eq!(dicom.dims(), truth.ct.dims);
@@ -33,13 +44,28 @@ fn dicom_and_nifti_give_the_same_ct_and_both_match_truth() {
     let d_nifti = worst_affine_difference(nifti.lps_from_index(), &truth.ct.lps_from_index);
     eprintln!("CT affine vs truth: DICOM {d_dicom:.2e} mm, NIfTI {d_nifti:.2e} mm");
     assert!(d_dicom < 1e-4 && d_nifti < 1e-4, "{d_dicom} {d_nifti}");
-    let differing = dicom.voxels.iter().zip(&nifti.voxels).filter(|(a, b)| a != b).count();
-    assert_eq!(differing, 0, "voxels differ between the DICOM and NIfTI reads");
+    let differing = dicom
+        .voxels
+        .iter()
+        .zip(&nifti.voxels)
+        .filter(|(a, b)| a != b)
+        .count();
+    assert_eq!(
+        differing, 0,
+        "voxels differ between the DICOM and NIfTI reads"
+    );
     let (lo, hi) = dicom.value_range().unwrap();
     eprintln!("CT: {:?} voxels, HU {lo}..{hi}", dicom.dims());
-    assert!(lo >= -1024.0 && hi >= 1000.0, "bone should reach ≥ 1000 HU: {lo}..{hi}");
+    assert!(
+        lo >= -1024.0 && hi >= 1000.0,
+        "bone should reach ≥ 1000 HU: {lo}..{hi}"
+    );
 
-    let mr = read_nifti(&fixture().join("imaging/mr.nii.gz"), &VolumeLimits::default()).unwrap();
+    let mr = read_nifti(
+        &fixture().join("imaging/mr.nii.gz"),
+        &VolumeLimits::default(),
+    )
+    .unwrap();
     let d_mr = worst_affine_difference(mr.lps_from_index(), &truth.mr.lps_from_index);
     eprintln!("MR affine vs truth: {d_mr:.2e} mm");
     assert_eq!(mr.dims(), truth.mr.dims);
@@ -79,36 +105,72 @@ fn edit_json(path: &Path, f: impl FnOnce(&mut Value)) {
 fn malformed_plans_and_registrations_are_refused_with_file_and_reason() {
     type Edit = fn(&mut Value);
     let plan_cases: &[(&str, Edit, &[&str])] = &[
-        ("non-unit normal", |v| v["planes"][0]["normal"][0] = Value::from(0.9), &["normal", "not 1"]),
-        ("a plane missing", |v| { v["planes"].as_array_mut().unwrap().pop(); }, &["exactly once"]),
-        ("landmark outside the CT", |v| {
-            let (_, l) = v["landmarks"].as_object_mut().unwrap().iter_mut().next().unwrap();
-            l["position_mm"][0] = Value::from(5000.0);
-        }, &["lies outside the CT volume"]),
-        ("entry point off the plane", |v| {
-            let x = v["planes"][1]["entry_mm"][2].as_f64().unwrap();
-            v["planes"][1]["entry_mm"][2] = Value::from(x + 2.0);
-        }, &["off the plane"]),
+        (
+            "non-unit normal",
+            |v| v["planes"][0]["normal"][0] = Value::from(0.9),
+            &["normal", "not 1"],
+        ),
+        (
+            "a plane missing",
+            |v| {
+                v["planes"].as_array_mut().unwrap().pop();
+            },
+            &["exactly once"],
+        ),
+        (
+            "landmark outside the CT",
+            |v| {
+                let (_, l) = v["landmarks"]
+                    .as_object_mut()
+                    .unwrap()
+                    .iter_mut()
+                    .next()
+                    .unwrap();
+                l["position_mm"][0] = Value::from(5000.0);
+            },
+            &["lies outside the CT volume"],
+        ),
+        (
+            "entry point off the plane",
+            |v| {
+                let x = v["planes"][1]["entry_mm"][2].as_f64().unwrap();
+                v["planes"][1]["entry_mm"][2] = Value::from(x + 2.0);
+            },
+            &["off the plane"],
+        ),
     ];
     let reg_cases: &[(&str, Edit, &[&str])] = &[
-        ("reflection", |v| {
-            for c in 0..4 {
-                let x = v["femur_marker_from_ct"]["matrix"][0][c].as_f64().unwrap();
-                v["femur_marker_from_ct"]["matrix"][0][c] = Value::from(-x);
-            }
-        }, &["femur_marker_from_ct", "determinant"]),
-        ("scaled rotation", |v| {
-            let x = v["ct_from_mr"]["matrix"][1][1].as_f64().unwrap();
-            v["ct_from_mr"]["matrix"][1][1] = Value::from(x * 1.01);
-        }, &["ct_from_mr", "orthonormal"]),
+        (
+            "reflection",
+            |v| {
+                for c in 0..4 {
+                    let x = v["femur_marker_from_ct"]["matrix"][0][c].as_f64().unwrap();
+                    v["femur_marker_from_ct"]["matrix"][0][c] = Value::from(-x);
+                }
+            },
+            &["femur_marker_from_ct", "determinant"],
+        ),
+        (
+            "scaled rotation",
+            |v| {
+                let x = v["ct_from_mr"]["matrix"][1][1].as_f64().unwrap();
+                v["ct_from_mr"]["matrix"][1][1] = Value::from(x * 1.01);
+            },
+            &["ct_from_mr", "orthonormal"],
+        ),
     ];
     let tmp = tempdir();
-    for (k, (file, cases)) in [("plan.json", plan_cases), ("registration.json", reg_cases)].iter().enumerate() {
+    for (k, (file, cases)) in [("plan.json", plan_cases), ("registration.json", reg_cases)]
+        .iter()
+        .enumerate()
+    {
         for (j, (name, edit, expect)) in cases.iter().enumerate() {
             let dir = tmp.path().join(format!("c{k}{j}"));
             copy_dir(&fixture(), &dir);
             edit_json(&dir.join(file), *edit);
-            let e = read_preop(&Case::open(&dir).unwrap(), &PreopOptions::default()).unwrap_err().to_string();
+            let e = read_preop(&Case::open(&dir).unwrap(), &PreopOptions::default())
+                .unwrap_err()
+                .to_string();
             eprintln!("{name:<28} → {e}");
             assert!(e.contains(file), "{name}: {e}");
             for s in *expect {
@@ -126,7 +188,13 @@ fn deid_command_leaves_no_identifier_and_the_same_volume() {
     fs::write(&key, [0x5au8; 48]).unwrap();
     let src = fixture().join("imaging/ct_dicom");
     let out = tmp.path().join("deid");
-    let r = arthrocut(&["deid", src.to_str().unwrap(), out.to_str().unwrap(), "--key-file", key.to_str().unwrap()]);
+    let r = arthrocut(&[
+        "deid",
+        src.to_str().unwrap(),
+        out.to_str().unwrap(),
+        "--key-file",
+        key.to_str().unwrap(),
+    ]);
     assert!(r.ok, "{}", r.stderr);
 
     // Identifying values of the input, read with dicom-object.
@@ -146,20 +214,32 @@ fn deid_command_leaves_no_identifier_and_the_same_volume() {
         tags::STUDY_DATE,
     ] {
         if let Ok(e) = obj.element(tag) {
-            let v = e.to_str().unwrap().trim_end_matches('\0').trim().to_string();
+            let v = e
+                .to_str()
+                .unwrap()
+                .trim_end_matches('\0')
+                .trim()
+                .to_string();
             if v.len() >= 4 {
                 secrets.push(v.clone());
                 secrets.extend(v.split('^').filter(|p| p.len() >= 4).map(str::to_string));
             }
         }
     }
-    assert!(secrets.len() >= 8, "the fixture should carry a synthetic identity: {secrets:?}");
+    assert!(
+        secrets.len() >= 8,
+        "the fixture should carry a synthetic identity: {secrets:?}"
+    );
     let mut files = Vec::new();
     let mut stack = vec![out.clone()];
     while let Some(d) = stack.pop() {
         for e in fs::read_dir(d).unwrap() {
             let p = e.unwrap().path();
-            if p.is_dir() { stack.push(p) } else { files.push(p) }
+            if p.is_dir() {
+                stack.push(p)
+            } else {
+                files.push(p)
+            }
         }
     }
     assert_eq!(files.len(), 56);
@@ -167,7 +247,8 @@ fn deid_command_leaves_no_identifier_and_the_same_volume() {
         let bytes = fs::read(f).unwrap();
         let path_text = f.to_string_lossy();
         for s in &secrets {
-            let found = bytes.windows(s.len()).any(|w| w == s.as_bytes()) || path_text.contains(s.as_str());
+            let found =
+                bytes.windows(s.len()).any(|w| w == s.as_bytes()) || path_text.contains(s.as_str());
             assert!(!found, "{s:?} survives in {}", f.display());
         }
     }
@@ -176,5 +257,37 @@ fn deid_command_leaves_no_identifier_and_the_same_volume() {
     assert_eq!(a.geometry, b.geometry);
     assert!(a.voxels == b.voxels, "pixels changed");
     assert_ne!(a.provenance.series_uid, b.provenance.series_uid);
-    eprintln!("deid: {} files, {} identifying values checked absent, volume unchanged", files.len(), secrets.len());
+    eprintln!(
+        "deid: {} files, {} identifying values checked absent, volume unchanged",
+        files.len(),
+        secrets.len()
+    );
+}
+
+#[test]
+fn nifti2_written_by_nibabel_reads_like_the_nifti1_source() {
+    let tmp = tempdir();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/write_nifti2.py");
+    for (src, out, extra) in [
+        ("ct.nii.gz", "ct2.nii.gz", None),
+        ("mr.nii.gz", "mr2_be.nii", Some("--big-endian")),
+    ] {
+        let src = fixture().join("imaging").join(src);
+        let out = tmp.path().join(out);
+        let mut cmd = std::process::Command::new(python());
+        cmd.arg(&script).arg(&src).arg(&out).args(extra);
+        let r = cmd.output().expect("python runs");
+        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+        let a = read_nifti(&src, &VolumeLimits::default()).unwrap();
+        let b = read_nifti(&out, &VolumeLimits::default()).unwrap();
+        assert_eq!(b.provenance.format, VolumeFormat::Nifti2);
+        assert_eq!(a.dims(), b.dims());
+        let d = (a.lps_from_index() - b.lps_from_index()).abs().max();
+        assert!(d < 1e-4, "{}: affine differs by {d}", out.display());
+        assert!(a.voxels == b.voxels, "{}: voxels differ", out.display());
+        eprintln!(
+            "{}: NIfTI-2 by nibabel, affine Δ {d:.1e} mm, voxels identical",
+            out.display()
+        );
+    }
 }

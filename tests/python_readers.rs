@@ -62,7 +62,12 @@ fn independent_readers_accept_the_noise_free_variant() {
 fn check_volume(src: &Path, flag: &str, out_name: &str) {
     let dir = tempdir();
     let out = dir.path().join(out_name);
-    let r = arthrocut(&["volume", src.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let r = arthrocut(&[
+        "volume",
+        src.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert!(r.ok, "{}", r.stderr);
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let res = Command::new(python())
@@ -74,12 +79,20 @@ fn check_volume(src: &Path, flag: &str, out_name: &str) {
         .expect("python runs");
     let text = String::from_utf8_lossy(&res.stdout);
     eprintln!("{text}");
-    assert!(res.status.success(), "{text}{}", String::from_utf8_lossy(&res.stderr));
+    assert!(
+        res.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&res.stderr)
+    );
 }
 
 #[test]
 fn pydicom_and_nibabel_agree_with_the_volume_command() {
     check_volume(&fixture().join("imaging/ct_dicom"), "--dicom", "ct.nii.gz");
-    check_volume(&fixture().join("imaging/ct.nii.gz"), "--nifti", "ct_from_nifti.nii");
+    check_volume(
+        &fixture().join("imaging/ct.nii.gz"),
+        "--nifti",
+        "ct_from_nifti.nii",
+    );
     check_volume(&fixture().join("imaging/mr.nii.gz"), "--nifti", "mr.nii.gz");
 }

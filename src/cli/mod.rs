@@ -137,7 +137,13 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             print_summary(&report, start.elapsed().as_secs_f64());
             Ok(())
         }
-        Command::Volume { src, out, series, allow_irregular_spacing, json } => {
+        Command::Volume {
+            src,
+            out,
+            series,
+            allow_irregular_spacing,
+            json,
+        } => {
             let reader = crate::ingest::dicom::DicomSeriesReader {
                 series_uid: series,
                 allow_irregular_spacing,
@@ -250,7 +256,10 @@ fn inspect(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
     let preop = crate::ingest::preop::read_preop(&case, &Default::default())?;
     let streams = read_streams(&case)?;
     let stats = streams.stats();
-    let volumes: Vec<_> = std::iter::once(&preop.ct).chain(preop.mr.as_ref()).map(|v| v.summary()).collect();
+    let volumes: Vec<_> = std::iter::once(&preop.ct)
+        .chain(preop.mr.as_ref())
+        .map(|v| v.summary())
+        .collect();
     if json {
         let v = serde_json::json!({
             "case_id": case.manifest.case_id,
@@ -272,7 +281,12 @@ fn inspect(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
     for v in &volumes {
         print!("{v}");
     }
-    println!("MR: {:?}; plan: {} planes, {} landmarks inside the CT", preop.mr_status, preop.plan.planes.len(), preop.plan.landmarks.len());
+    println!(
+        "MR: {:?}; plan: {} planes, {} landmarks inside the CT",
+        preop.mr_status,
+        preop.plan.planes.len(),
+        preop.plan.landmarks.len()
+    );
     println!(
         "{:<32} {:>8} {:>9} {:>9} {:>11} {:>5} {:>5}  statuses / notes",
         "stream", "samples", "span s", "rate Hz", "jitter p95", "gaps", "dup/back"

@@ -34,6 +34,18 @@ pub struct CaseManifest {
     /// Topics of the ROS 2 recording.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mcap: Option<McapTopics>,
+    /// Which DICOM series to read when a folder holds several.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub imaging: Option<ImagingChoice>,
+}
+
+/// `[imaging]`: the series to read from `files.ct_dicom` (default: chosen by rule — CT, then
+/// the most slices — and reported).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImagingChoice {
+    /// SeriesInstanceUID of the CT series.
+    pub ct_series_uid: Option<String>,
 }
 
 /// Left or right knee.

@@ -990,7 +990,11 @@ fn deid_file(
         .element_opt(tags::SERIES_INSTANCE_UID)
         .ok()
         .flatten()
-        .and_then(|e| e.to_str().ok().map(|s| s.trim_end_matches('\0').trim().to_string()))
+        .and_then(|e| {
+            e.to_str()
+                .ok()
+                .map(|s| s.trim_end_matches('\0').trim().to_string())
+        })
         .filter(|s| !s.is_empty())
         .unwrap_or_else(|| "no-series".to_string());
     let out = out_dir

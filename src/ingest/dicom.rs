@@ -144,12 +144,21 @@ pub struct DicomScan {
 
 /// A one-line description of a candidate, for messages (UID, modality, slices, key).
 pub fn describe(c: &SeriesCandidate) -> String {
-    format!("series {} ({}, {} slices, {})", c.series_uid, c.modality, c.slices.len(), c.stack_key)
+    format!(
+        "series {} ({}, {} slices, {})",
+        c.series_uid,
+        c.modality,
+        c.slices.len(),
+        c.stack_key
+    )
 }
 
 /// Every file under `dir`, sorted (deterministic regardless of directory order).
 fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
-    let mut entries: Vec<_> = std::fs::read_dir(dir).at(dir)?.collect::<std::io::Result<_>>().at(dir)?;
+    let mut entries: Vec<_> = std::fs::read_dir(dir)
+        .at(dir)?
+        .collect::<std::io::Result<_>>()
+        .at(dir)?;
     entries.sort_by_key(|e| e.file_name());
     for e in entries {
         let p = e.path();
@@ -188,14 +197,21 @@ fn elem(obj: &InMemDicomObject, tag: Tag) -> Option<&InMemElement> {
 }
 
 fn text(obj: &InMemDicomObject, tag: Tag) -> Option<String> {
-    elem(obj, tag).and_then(|e| e.to_str().ok()).map(|s| s.trim_matches(|c: char| c == '\0' || c.is_whitespace()).to_string())
+    elem(obj, tag).and_then(|e| e.to_str().ok()).map(|s| {
+        s.trim_matches(|c: char| c == '\0' || c.is_whitespace())
+            .to_string()
+    })
 }
 
 fn floats(path: &Path, obj: &InMemDicomObject, tag: Tag, n: usize) -> Result<Option<Vec<f64>>> {
-    let Some(e) = elem(obj, tag) else { return Ok(None) };
-    let v = e
-        .to_multi_float64()
-        .map_err(|err| Error::AtRecord { path: path.into(), record: tag_name(tag), message: format!("not a list of numbers: {err}") })?;
+    let Some(e) = elem(obj, tag) else {
+        return Ok(None);
+    };
+    let v = e.to_multi_float64().map_err(|err| Error::AtRecord {
+        path: path.into(),
+        record: tag_name(tag),
+        message: format!("not a list of numbers: {err}"),
+    })?;
     if v.len() != n || v.iter().any(|x| !x.is_finite()) {
         return Err(Error::AtRecord {
             path: path.into(),
@@ -208,7 +224,9 @@ fn floats(path: &Path, obj: &InMemDicomObject, tag: Tag, n: usize) -> Result<Opt
 
 /// First item of sequence `seq` in `obj`.
 fn first_item(obj: &InMemDicomObject, seq: Tag) -> Option<&InMemDicomObject> {
-    elem(obj, seq).and_then(|e| e.items()).and_then(|items| items.first())
+    elem(obj, seq)
+        .and_then(|e| e.items())
+        .and_then(|items| items.first())
 }
 
 /// The first item of sequence `seq` (e.g. PlanePositionSequence) in a functional group item.
@@ -226,7 +244,10 @@ fn read_header(path: &Path) -> Result<Option<Vec<SliceHeader>>> {
         .open_file(path)
         .map_err(|e| Error::invalid(path, format!("not a readable DICOM file: {e}")))?;
     let meta = obj.meta();
-    let sop_class = meta.media_storage_sop_class_uid().trim_end_matches('\0').to_string();
+    let sop_class = meta
+        .media_storage_sop_class_uid()
+        .trim_end_matches('\0')
+        .to_string();
     if sop_class == "1.2.840.10008.1.3.10" {
         return Ok(None); // DICOMDIR
     }
@@ -236,11 +257,19 @@ fn read_header(path: &Path) -> Result<Option<Vec<SliceHeader>>> {
         return Ok(None); // not an image (e.g. a structured report, a presentation state)
     };
     let int = |e: &InMemElement, tag: Tag| -> Result<u32> {
-        e.to_int::<u32>().map_err(|err| Error::AtRecord { path: path.into(), record: tag_name(tag), message: format!("not an unsigned integer: {err}") })
+        e.to_int::<u32>().map_err(|err| Error::AtRecord {
+            path: path.into(),
+            record: tag_name(tag),
+            message: format!("not an unsigned integer: {err}"),
+        })
     };
     let rows = int(rows, tags::ROWS)?;
     let columns = int(
-        elem(o, tags::COLUMNS).ok_or_else(|| Error::AtRecord { path: path.into(), record: tag_name(tags::COLUMNS), message: "missing".into() })?,
+        elem(o, tags::COLUMNS).ok_or_else(|| Error::AtRecord {
+            path: path.into(),
+            record: tag_name(tags::COLUMNS),
+            message: "missing".into(),
+        })?,
         tags::COLUMNS,
     )?;
     let samples_per_pixel = match elem(o, tags::SAMPLES_PER_PIXEL) {
@@ -251,11 +280,13 @@ fn read_header(path: &Path) -> Result<Option<Vec<SliceHeader>>> {
         Some(e) => int(e, tags::NUMBER_OF_FRAMES)?.max(1),
         None => 1,
     };
-    let series_uid = text(o, tags::SERIES_INSTANCE_UID).filter(|s| !s.is_empty()).ok_or_else(|| Error::AtRecord {
-        path: path.into(),
-        record: tag_name(tags::SERIES_INSTANCE_UID),
-        message: "SeriesInstanceUID is missing or empty".into(),
-    })?;
+    let series_uid = text(o, tags::SERIES_INSTANCE_UID)
+        .filter(|s| !s.is_empty())
+        .ok_or_else(|| Error::AtRecord {
+            path: path.into(),
+            record: tag_name(tags::SERIES_INSTANCE_UID),
+            message: "SeriesInstanceUID is missing or empty".into(),
+        })?;
     let modality = text(o, tags::MODALITY).unwrap_or_default();
     let image_type = text(o, tags::IMAGE_TYPE).unwrap_or_default();
 
@@ -290,16 +321,31 @@ fn read_header(path: &Path) -> Result<Option<Vec<SliceHeader>>> {
     };
     let missing = |tag: Tag, frame: usize| Error::AtRecord {
         path: path.into(),
-        record: if frames > 1 { format!("frame {}: {}", frame + 1, tag_name(tag)) } else { tag_name(tag) },
+        record: if frames > 1 {
+            format!("frame {}: {}", frame + 1, tag_name(tag))
+        } else {
+            tag_name(tag)
+        },
         message: "missing: the slice cannot be placed in patient space".into(),
     };
     let mut out = Vec::with_capacity(frames as usize);
     for f in 0..frames as usize {
-        let spacing = lookup(tags::PIXEL_SPACING, tags::PIXEL_MEASURES_SEQUENCE, 2, f)?.ok_or_else(|| missing(tags::PIXEL_SPACING, f))?;
-        let iop = lookup(tags::IMAGE_ORIENTATION_PATIENT, tags::PLANE_ORIENTATION_SEQUENCE, 6, f)?
-            .ok_or_else(|| missing(tags::IMAGE_ORIENTATION_PATIENT, f))?;
-        let ipp = lookup(tags::IMAGE_POSITION_PATIENT, tags::PLANE_POSITION_SEQUENCE, 3, f)?
-            .ok_or_else(|| missing(tags::IMAGE_POSITION_PATIENT, f))?;
+        let spacing = lookup(tags::PIXEL_SPACING, tags::PIXEL_MEASURES_SEQUENCE, 2, f)?
+            .ok_or_else(|| missing(tags::PIXEL_SPACING, f))?;
+        let iop = lookup(
+            tags::IMAGE_ORIENTATION_PATIENT,
+            tags::PLANE_ORIENTATION_SEQUENCE,
+            6,
+            f,
+        )?
+        .ok_or_else(|| missing(tags::IMAGE_ORIENTATION_PATIENT, f))?;
+        let ipp = lookup(
+            tags::IMAGE_POSITION_PATIENT,
+            tags::PLANE_POSITION_SEQUENCE,
+            3,
+            f,
+        )?
+        .ok_or_else(|| missing(tags::IMAGE_POSITION_PATIENT, f))?;
         if spacing.iter().any(|&s| s <= 0.0) {
             return Err(Error::AtRecord {
                 path: path.into(),
@@ -309,11 +355,14 @@ fn read_header(path: &Path) -> Result<Option<Vec<SliceHeader>>> {
         }
         let r = Vector3::new(iop[0], iop[1], iop[2]);
         let c = Vector3::new(iop[3], iop[4], iop[5]);
-        if (r.norm() - 1.0).abs() > 1e-3 || (c.norm() - 1.0).abs() > 1e-3 || r.dot(&c).abs() > 1e-3 {
+        if (r.norm() - 1.0).abs() > 1e-3 || (c.norm() - 1.0).abs() > 1e-3 || r.dot(&c).abs() > 1e-3
+        {
             return Err(Error::AtRecord {
                 path: path.into(),
                 record: tag_name(tags::IMAGE_ORIENTATION_PATIENT),
-                message: format!("row and column cosines {iop:?} are not two orthogonal unit vectors"),
+                message: format!(
+                    "row and column cosines {iop:?} are not two orthogonal unit vectors"
+                ),
             });
         }
         out.push(SliceHeader {
@@ -338,12 +387,17 @@ fn read_header(path: &Path) -> Result<Option<Vec<SliceHeader>>> {
 /// into candidate stacks.
 pub fn scan_dicom_folder(dir: &Path) -> Result<DicomScan> {
     if !dir.is_dir() {
-        return Err(Error::invalid(dir, "not a folder (a DICOM series is read from its folder)"));
+        return Err(Error::invalid(
+            dir,
+            "not a folder (a DICOM series is read from its folder)",
+        ));
     }
     let mut files = Vec::new();
     walk(dir, &mut files)?;
-    let headers: Vec<(PathBuf, Option<Vec<SliceHeader>>)> =
-        files.into_par_iter().map(|p| read_header(&p).map(|h| (p, h))).collect::<Result<_>>()?;
+    let headers: Vec<(PathBuf, Option<Vec<SliceHeader>>)> = files
+        .into_par_iter()
+        .map(|p| read_header(&p).map(|h| (p, h)))
+        .collect::<Result<_>>()?;
     let mut groups: BTreeMap<(String, String), SeriesCandidate> = BTreeMap::new();
     let mut scan = DicomScan::default();
     for (path, h) in headers {
@@ -371,12 +425,19 @@ pub fn scan_dicom_folder(dir: &Path) -> Result<DicomScan> {
 
 /// Chooses the stack to read: the named series (which must be one stack), else by rule.
 /// Returns the candidate and, when there was a choice, a sentence saying what was chosen.
-fn choose<'a>(dir: &Path, scan: &'a DicomScan, reader: &DicomSeriesReader) -> Result<(&'a SeriesCandidate, Option<String>)> {
+fn choose<'a>(
+    dir: &Path,
+    scan: &'a DicomScan,
+    reader: &DicomSeriesReader,
+) -> Result<(&'a SeriesCandidate, Option<String>)> {
     let c = &scan.candidates;
     if c.is_empty() {
         return Err(Error::invalid(
             dir,
-            format!("no DICOM image found ({} files skipped as not DICOM images)", scan.skipped.len()),
+            format!(
+                "no DICOM image found ({} files skipped as not DICOM images)",
+                scan.skipped.len()
+            ),
         ));
     }
     if let Some(uid) = &reader.series_uid {
@@ -394,14 +455,26 @@ fn choose<'a>(dir: &Path, scan: &'a DicomScan, reader: &DicomSeriesReader) -> Re
         };
     }
     let wanted = |s: &SeriesCandidate| reader.modality.as_deref().is_none_or(|m| s.modality == m);
-    let pool: Vec<&SeriesCandidate> = if c.iter().any(wanted) { c.iter().filter(|s| wanted(s)).collect() } else { c.iter().collect() };
+    let pool: Vec<&SeriesCandidate> = if c.iter().any(wanted) {
+        c.iter().filter(|s| wanted(s)).collect()
+    } else {
+        c.iter().collect()
+    };
     let best = pool
         .iter()
         .copied()
-        .max_by(|a, b| a.slices.len().cmp(&b.slices.len()).then_with(|| b.series_uid.cmp(&a.series_uid)))
+        .max_by(|a, b| {
+            a.slices
+                .len()
+                .cmp(&b.slices.len())
+                .then_with(|| b.series_uid.cmp(&a.series_uid))
+        })
         .expect("pool is not empty");
     // Two stacks of the chosen series: a series with mixed geometry, not a choice to make.
-    let same_uid: Vec<&SeriesCandidate> = c.iter().filter(|s| s.series_uid == best.series_uid).collect();
+    let same_uid: Vec<&SeriesCandidate> = c
+        .iter()
+        .filter(|s| s.series_uid == best.series_uid)
+        .collect();
     if same_uid.len() > 1 {
         return Err(mixed(dir, &same_uid));
     }
@@ -410,8 +483,16 @@ fn choose<'a>(dir: &Path, scan: &'a DicomScan, reader: &DicomSeriesReader) -> Re
             "{} candidate stacks; read {} (rule: {}most slices); others: {}",
             c.len(),
             describe(best),
-            reader.modality.as_deref().map(|m| format!("modality {m}, then ")).unwrap_or_default(),
-            c.iter().filter(|s| !std::ptr::eq(*s, best)).map(describe).collect::<Vec<_>>().join("; ")
+            reader
+                .modality
+                .as_deref()
+                .map(|m| format!("modality {m}, then "))
+                .unwrap_or_default(),
+            c.iter()
+                .filter(|s| !std::ptr::eq(*s, best))
+                .map(describe)
+                .collect::<Vec<_>>()
+                .join("; ")
         )
     });
     Ok((best, note))
@@ -425,7 +506,11 @@ fn mixed(dir: &Path, stacks: &[&SeriesCandidate]) -> Error {
              so it is not one volume: {}",
             stacks[0].series_uid,
             stacks.len(),
-            stacks.iter().map(|s| format!("{} slices with {}", s.slices.len(), s.stack_key)).collect::<Vec<_>>().join("; ")
+            stacks
+                .iter()
+                .map(|s| format!("{} slices with {}", s.slices.len(), s.stack_key))
+                .collect::<Vec<_>>()
+                .join("; ")
         ),
     )
 }
@@ -450,7 +535,12 @@ pub fn stack_geometry(
     let n = first.normal();
     let mut slices = stack.slices.clone();
     let pos = |s: &SliceHeader| Vector3::from(s.position_mm).dot(&n);
-    slices.sort_by(|a, b| pos(a).total_cmp(&pos(b)).then_with(|| a.path.cmp(&b.path)).then(a.frame.cmp(&b.frame)));
+    slices.sort_by(|a, b| {
+        pos(a)
+            .total_cmp(&pos(b))
+            .then_with(|| a.path.cmp(&b.path))
+            .then(a.frame.cmp(&b.frame))
+    });
     let o = &first.orientation;
     let col_dir = Vector3::new(o[0], o[1], o[2]) * first.pixel_spacing_mm[1];
     let row_dir = Vector3::new(o[3], o[4], o[5]) * first.pixel_spacing_mm[0];
@@ -491,7 +581,11 @@ pub fn stack_geometry(
                         slice_name(&w[1])
                     ));
                 } else {
-                    irregular.push(format!("{dk:.4} mm between {} and {}", slice_name(&w[0]), slice_name(&w[1])));
+                    irregular.push(format!(
+                        "{dk:.4} mm between {} and {}",
+                        slice_name(&w[0]),
+                        slice_name(&w[1])
+                    ));
                 }
             }
         }
@@ -501,19 +595,34 @@ pub fn stack_geometry(
                 what.push(format!("missing slices: {}", gaps.join("; ")));
             }
             if !irregular.is_empty() {
-                what.push(format!("non-uniform spacing (median step {median:.4} mm): {}", irregular.join("; ")));
+                what.push(format!(
+                    "non-uniform spacing (median step {median:.4} mm): {}",
+                    irregular.join("; ")
+                ));
             }
             let msg = format!("series {}: {}", stack.series_uid, what.join("; "));
             if reader.allow_irregular_spacing {
                 warnings.push(format!("{msg} — read anyway with the median step"));
             } else {
-                return Err(Error::invalid(dir, format!("{msg} (refused: the volume would be geometrically wrong)")));
+                return Err(Error::invalid(
+                    dir,
+                    format!("{msg} (refused: the volume would be geometrically wrong)"),
+                ));
             }
         }
         // Mean step vector from the ends; with uniform spacing this is exact.
         let span = Vector3::from(slices[k - 1].position_mm) - Vector3::from(slices[0].position_mm);
-        let step = if gaps.is_empty() && irregular.is_empty() { span / (k - 1) as f64 } else { n * median };
-        let tilt_deg = step.normalize().dot(&n).clamp(-1.0, 1.0).acos().to_degrees();
+        let step = if gaps.is_empty() && irregular.is_empty() {
+            span / (k - 1) as f64
+        } else {
+            n * median
+        };
+        let tilt_deg = step
+            .normalize()
+            .dot(&n)
+            .clamp(-1.0, 1.0)
+            .acos()
+            .to_degrees();
         if tilt_deg > reader.max_tilt_deg {
             return Err(Error::invalid(
                 dir,
@@ -533,7 +642,10 @@ pub fn stack_geometry(
         m[(r, 2)] = step[r];
         m[(r, 3)] = slices[0].position_mm[r];
     }
-    let geometry = VolumeGeometry { dims: [first.columns as usize, first.rows as usize, k], lps_from_index: m };
+    let geometry = VolumeGeometry {
+        dims: [first.columns as usize, first.rows as usize, k],
+        lps_from_index: m,
+    };
     Ok((slices, geometry, warnings))
 }
 
@@ -544,23 +656,35 @@ pub fn read_dicom_series(dir: &Path, reader: &DicomSeriesReader) -> Result<Volum
     let (slices, geometry, mut warnings) = stack_geometry(dir, stack, reader)?;
     warnings.extend(note);
     if !scan.skipped.is_empty() {
-        warnings.push(format!("{} files skipped (not DICOM images)", scan.skipped.len()));
+        warnings.push(format!(
+            "{} files skipped (not DICOM images)",
+            scan.skipped.len()
+        ));
     }
     let first = &slices[0];
     if first.samples_per_pixel != 1 {
         return Err(Error::AtRecord {
             path: first.path.clone(),
             record: tag_name(tags::SAMPLES_PER_PIXEL),
-            message: format!("{} samples per pixel: only grayscale volumes are read", first.samples_per_pixel),
+            message: format!(
+                "{} samples per pixel: only grayscale volumes are read",
+                first.samples_per_pixel
+            ),
         });
     }
-    let voxels = geometry.dims.iter().try_fold(1u64, |a, &d| a.checked_mul(d as u64));
+    let voxels = geometry
+        .dims
+        .iter()
+        .try_fold(1u64, |a, &d| a.checked_mul(d as u64));
     match voxels {
         Some(v) if v <= reader.limits.max_voxels => {}
         _ => {
             return Err(Error::invalid(
                 dir,
-                format!("{:?} voxels exceed the limit of {} voxels", geometry.dims, reader.limits.max_voxels),
+                format!(
+                    "{:?} voxels exceed the limit of {} voxels",
+                    geometry.dims, reader.limits.max_voxels
+                ),
             ));
         }
     }
@@ -568,7 +692,10 @@ pub fn read_dicom_series(dir: &Path, reader: &DicomSeriesReader) -> Result<Volum
     // Decode each file once (a multi-frame file holds several slices), in parallel.
     let mut by_file: BTreeMap<&Path, Vec<(u32, usize)>> = BTreeMap::new();
     for (k, s) in slices.iter().enumerate() {
-        by_file.entry(s.path.as_path()).or_default().push((s.frame, k));
+        by_file
+            .entry(s.path.as_path())
+            .or_default()
+            .push((s.frame, k));
     }
     let decoded: Vec<Vec<(usize, Vec<f32>)>> = by_file
         .into_par_iter()
@@ -578,7 +705,8 @@ pub fn read_dicom_series(dir: &Path, reader: &DicomSeriesReader) -> Result<Volum
     for (k, values) in decoded.into_iter().flatten() {
         voxels[k * plane..(k + 1) * plane].copy_from_slice(&values);
     }
-    let mut transfer_syntaxes: Vec<&str> = slices.iter().map(|s| s.transfer_syntax.as_str()).collect();
+    let mut transfer_syntaxes: Vec<&str> =
+        slices.iter().map(|s| s.transfer_syntax.as_str()).collect();
     transfer_syntaxes.sort_unstable();
     transfer_syntaxes.dedup();
     let mut sources: Vec<PathBuf> = slices.iter().map(|s| s.path.clone()).collect();
@@ -598,11 +726,19 @@ pub fn read_dicom_series(dir: &Path, reader: &DicomSeriesReader) -> Result<Volum
 }
 
 /// Decodes `frames` of one file into modality values; `(frame, slice index)` pairs.
-fn decode_frames(path: &Path, frames: &[(u32, usize)], plane: usize) -> Result<Vec<(usize, Vec<f32>)>> {
+fn decode_frames(
+    path: &Path,
+    frames: &[(u32, usize)],
+    plane: usize,
+) -> Result<Vec<(usize, Vec<f32>)>> {
     let obj = OpenFileOptions::new()
         .open_file(path)
         .map_err(|e| Error::invalid(path, format!("not a readable DICOM file: {e}")))?;
-    let ts = obj.meta().transfer_syntax().trim_end_matches('\0').to_string();
+    let ts = obj
+        .meta()
+        .transfer_syntax()
+        .trim_end_matches('\0')
+        .to_string();
     let ts_name = dicom_transfer_syntax_registry::TransferSyntaxRegistry
         .get(&ts)
         .map(|t| t.name().to_string())
@@ -617,12 +753,17 @@ fn decode_frames(path: &Path, frames: &[(u32, usize)], plane: usize) -> Result<V
     frames
         .iter()
         .map(|&(f, k)| {
-            let v: Vec<f32> = data.to_vec_frame_with_options(f, &opts).map_err(|e| cannot(&e))?;
+            let v: Vec<f32> = data
+                .to_vec_frame_with_options(f, &opts)
+                .map_err(|e| cannot(&e))?;
             if v.len() != plane {
                 return Err(Error::AtRecord {
                     path: path.into(),
                     record: format!("frame {}", f + 1),
-                    message: format!("decoded {} values, expected rows × columns = {plane}", v.len()),
+                    message: format!(
+                        "decoded {} values, expected rows × columns = {plane}",
+                        v.len()
+                    ),
                 });
             }
             Ok((k, v))
@@ -645,7 +786,12 @@ pub struct CandidateSummary {
 
 impl From<&SeriesCandidate> for CandidateSummary {
     fn from(c: &SeriesCandidate) -> Self {
-        CandidateSummary { series_uid: c.series_uid.clone(), modality: c.modality.clone(), slices: c.slices.len(), stack_key: c.stack_key.clone() }
+        CandidateSummary {
+            series_uid: c.series_uid.clone(),
+            modality: c.modality.clone(),
+            slices: c.slices.len(),
+            stack_key: c.stack_key.clone(),
+        }
     }
 }
 
@@ -680,9 +826,16 @@ mod tests {
 
     /// Files sorted by position along the normal (the order the reader must find).
     fn by_position(files: &[PathBuf]) -> Vec<PathBuf> {
-        let mut h: Vec<SliceHeader> = files.iter().map(|f| read_header(f).unwrap().unwrap().remove(0)).collect();
+        let mut h: Vec<SliceHeader> = files
+            .iter()
+            .map(|f| read_header(f).unwrap().unwrap().remove(0))
+            .collect();
         let n = h[0].normal();
-        h.sort_by(|a, b| Vector3::from(a.position_mm).dot(&n).total_cmp(&Vector3::from(b.position_mm).dot(&n)));
+        h.sort_by(|a, b| {
+            Vector3::from(a.position_mm)
+                .dot(&n)
+                .total_cmp(&Vector3::from(b.position_mm).dot(&n))
+        });
         h.into_iter().map(|s| s.path).collect()
     }
 
@@ -693,7 +846,12 @@ mod tests {
     }
 
     fn ds(v: &[f64]) -> PrimitiveValue {
-        PrimitiveValue::from(v.iter().map(|x| format!("{x:.6}")).collect::<Vec<_>>().join("\\"))
+        PrimitiveValue::from(
+            v.iter()
+                .map(|x| format!("{x:.6}"))
+                .collect::<Vec<_>>()
+                .join("\\"),
+        )
     }
 
     fn ipp(path: &Path) -> [f64; 3] {
@@ -702,12 +860,18 @@ mod tests {
 
     fn set_ipp(path: &Path, p: [f64; 3]) {
         edit(path, |o| {
-            o.put(DataElement::new(tags::IMAGE_POSITION_PATIENT, VR::DS, ds(&p)));
+            o.put(DataElement::new(
+                tags::IMAGE_POSITION_PATIENT,
+                VR::DS,
+                ds(&p),
+            ));
         });
     }
 
     fn err(dir: &Path) -> String {
-        let e = read_dicom_series(dir, &DicomSeriesReader::default()).unwrap_err().to_string();
+        let e = read_dicom_series(dir, &DicomSeriesReader::default())
+            .unwrap_err()
+            .to_string();
         eprintln!("{e}");
         e
     }
@@ -721,7 +885,8 @@ mod tests {
         let mut worst = 0f64;
         for r in 0..4 {
             for c in 0..4 {
-                worst = worst.max((v.lps_from_index()[(r, c)] - truth.ct.lps_from_index[r][c]).abs());
+                worst =
+                    worst.max((v.lps_from_index()[(r, c)] - truth.ct.lps_from_index[r][c]).abs());
             }
         }
         assert!(worst < 1e-4, "affine differs from truth by {worst}");
@@ -730,7 +895,9 @@ mod tests {
         assert_eq!(v.provenance.sources.len(), truth.ct.dims[2]);
         // Independent reader: nifti-rs on the NIfTI export of the same scan, voxel for voxel.
         use nifti::{IntoNdArray, NiftiObject};
-        let nii = nifti::ReaderOptions::new().read_file(fixture().join("imaging/ct.nii.gz")).unwrap();
+        let nii = nifti::ReaderOptions::new()
+            .read_file(fixture().join("imaging/ct.nii.gz"))
+            .unwrap();
         let arr = nii.into_volume().into_ndarray::<f32>().unwrap();
         let [ni, nj, nk] = v.dims();
         let mut differ = 0usize;
@@ -757,7 +924,11 @@ mod tests {
         let n = sorted.len();
         for (k, f) in sorted.iter().enumerate() {
             edit(f, |o| {
-                o.put(DataElement::new(tags::INSTANCE_NUMBER, VR::IS, PrimitiveValue::from(((k * 7) % n + 1).to_string())));
+                o.put(DataElement::new(
+                    tags::INSTANCE_NUMBER,
+                    VR::IS,
+                    PrimitiveValue::from(((k * 7) % n + 1).to_string()),
+                ));
             });
             fs::rename(f, tmp.path().join(format!("tmp{:03}", n - k))).unwrap();
         }
@@ -772,10 +943,20 @@ mod tests {
         let sorted = by_position(&files);
         fs::remove_file(&sorted[10]).unwrap();
         let e = err(tmp.path());
-        assert!(e.contains("1 slice(s) missing") && e.contains("refused"), "{e}");
-        let lenient = DicomSeriesReader { allow_irregular_spacing: true, ..Default::default() };
+        assert!(
+            e.contains("1 slice(s) missing") && e.contains("refused"),
+            "{e}"
+        );
+        let lenient = DicomSeriesReader {
+            allow_irregular_spacing: true,
+            ..Default::default()
+        };
         let v = read_dicom_series(tmp.path(), &lenient).unwrap();
-        assert!(v.provenance.warnings.iter().any(|w| w.contains("missing")), "{:?}", v.provenance.warnings);
+        assert!(
+            v.provenance.warnings.iter().any(|w| w.contains("missing")),
+            "{:?}",
+            v.provenance.warnings
+        );
     }
 
     #[test]
@@ -786,7 +967,10 @@ mod tests {
         let (a, b) = (ipp(&s[4]), ipp(&s[5]));
         set_ipp(&s[5], std::array::from_fn(|r| b[r] + 0.3 * (b[r] - a[r])));
         let e = err(tmp.path());
-        assert!(e.contains("non-uniform spacing") && e.contains(&s[5].display().to_string()), "{e}");
+        assert!(
+            e.contains("non-uniform spacing") && e.contains(&s[5].display().to_string()),
+            "{e}"
+        );
 
         // Duplicate position.
         let (tmp, files) = series_copy();
@@ -801,7 +985,10 @@ mod tests {
         let iop = read_header(&s[0]).unwrap().unwrap()[0].orientation;
         for (k, f) in s.iter().enumerate() {
             let p = ipp(f);
-            set_ipp(f, std::array::from_fn(|r| p[r] + 0.2 * k as f64 * iop[3 + r]));
+            set_ipp(
+                f,
+                std::array::from_fn(|r| p[r] + 0.2 * k as f64 * iop[3 + r]),
+            );
         }
         let e = err(tmp.path());
         assert!(e.contains("tilted") && e.contains("gantry"), "{e}");
@@ -809,7 +996,11 @@ mod tests {
         // Mixed orientation within one series.
         let (tmp, files) = series_copy();
         edit(&files[3], |o| {
-            o.put(DataElement::new(tags::IMAGE_ORIENTATION_PATIENT, VR::DS, ds(&[0.0, 1.0, 0.0, 0.0, 0.0, -1.0])));
+            o.put(DataElement::new(
+                tags::IMAGE_ORIENTATION_PATIENT,
+                VR::DS,
+                ds(&[0.0, 1.0, 0.0, 0.0, 0.0, -1.0]),
+            ));
         });
         let e = err(tmp.path());
         assert!(e.contains("mixes 2 geometries"), "{e}");
@@ -825,30 +1016,66 @@ mod tests {
             let dst = sub.join(f.file_name().unwrap());
             fs::copy(f, &dst).unwrap();
             edit(&dst, |o| {
-                o.put(DataElement::new(tags::SERIES_INSTANCE_UID, VR::UI, PrimitiveValue::from("2.25.1234")));
+                o.put(DataElement::new(
+                    tags::SERIES_INSTANCE_UID,
+                    VR::UI,
+                    PrimitiveValue::from("2.25.1234"),
+                ));
             });
         }
         fs::write(tmp.path().join("README.txt"), "not dicom").unwrap();
-        let main_uid = read_header(&files[0]).unwrap().unwrap()[0].series_uid.clone();
+        let main_uid = read_header(&files[0]).unwrap().unwrap()[0]
+            .series_uid
+            .clone();
         let v = read_dicom_series(tmp.path(), &DicomSeriesReader::default()).unwrap();
         assert_eq!(v.provenance.series_uid.as_deref(), Some(main_uid.as_str()));
-        assert!(v.provenance.warnings.iter().any(|w| w.contains("2 candidate stacks") && w.contains("2.25.1234")));
-        assert!(v.provenance.warnings.iter().any(|w| w.contains("1 files skipped")));
-        let pick = DicomSeriesReader { series_uid: Some("2.25.1234".into()), ..Default::default() };
+        assert!(
+            v.provenance
+                .warnings
+                .iter()
+                .any(|w| w.contains("2 candidate stacks") && w.contains("2.25.1234"))
+        );
+        assert!(
+            v.provenance
+                .warnings
+                .iter()
+                .any(|w| w.contains("1 files skipped"))
+        );
+        let pick = DicomSeriesReader {
+            series_uid: Some("2.25.1234".into()),
+            ..Default::default()
+        };
         assert_eq!(read_dicom_series(tmp.path(), &pick).unwrap().dims()[2], 10);
-        let none = DicomSeriesReader { series_uid: Some("1.2.3".into()), ..Default::default() };
-        let e = read_dicom_series(tmp.path(), &none).unwrap_err().to_string();
-        assert!(e.contains("series 1.2.3 not found") && e.contains("2.25.1234"), "{e}");
+        let none = DicomSeriesReader {
+            series_uid: Some("1.2.3".into()),
+            ..Default::default()
+        };
+        let e = read_dicom_series(tmp.path(), &none)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("series 1.2.3 not found") && e.contains("2.25.1234"),
+            "{e}"
+        );
     }
 
     #[test]
     fn rescale_is_applied() {
         let (tmp, files) = series_copy();
         let want = read_dicom_series(tmp.path(), &DicomSeriesReader::default()).unwrap();
-        let intercept = open_file(&files[0]).unwrap().element(tags::RESCALE_INTERCEPT).unwrap().to_float64().unwrap();
+        let intercept = open_file(&files[0])
+            .unwrap()
+            .element(tags::RESCALE_INTERCEPT)
+            .unwrap()
+            .to_float64()
+            .unwrap();
         for f in &files {
             edit(f, |o| {
-                o.put(DataElement::new(tags::RESCALE_SLOPE, VR::DS, PrimitiveValue::from("2")));
+                o.put(DataElement::new(
+                    tags::RESCALE_SLOPE,
+                    VR::DS,
+                    PrimitiveValue::from("2"),
+                ));
             });
         }
         let got = read_dicom_series(tmp.path(), &DicomSeriesReader::default()).unwrap();
@@ -876,18 +1103,114 @@ mod tests {
             o.remove_element(tags::IMAGE_POSITION_PATIENT);
         });
         let e = err(tmp.path());
-        assert!(e.contains("(0020,0032)") && e.contains(&files[1].display().to_string()), "{e}");
+        assert!(
+            e.contains("(0020,0032)") && e.contains(&files[1].display().to_string()),
+            "{e}"
+        );
 
         // Pixel data declared in a transfer syntax without a decoder here (JPEG-LS).
         let (tmp, files) = series_copy();
         edit(&files[0], |o| {
-            o.meta_mut().set_transfer_syntax(&dicom_transfer_syntax_registry::entries::JPEG_LS_LOSSLESS_IMAGE_COMPRESSION);
+            o.meta_mut().set_transfer_syntax(
+                &dicom_transfer_syntax_registry::entries::JPEG_LS_LOSSLESS_IMAGE_COMPRESSION,
+            );
         });
         let e = err(tmp.path());
-        assert!(e.contains("1.2.840.10008.1.2.4.80") && e.contains(&files[0].display().to_string()), "{e}");
+        assert!(
+            e.contains("1.2.840.10008.1.2.4.80") && e.contains(&files[0].display().to_string()),
+            "{e}"
+        );
 
         // Empty folder.
         let tmp = tempfile::tempdir().unwrap();
         assert!(err(tmp.path()).contains("no DICOM image found"));
+    }
+
+    #[test]
+    fn an_enhanced_multiframe_object_reads_like_the_single_frame_series() {
+        use dicom_core::value::DataSetSequence;
+        let (tmp, files) = series_copy();
+        let want = read_dicom_series(tmp.path(), &DicomSeriesReader::default()).unwrap();
+        let sorted = by_position(&files);
+        let seq = |tag: Tag, items: Vec<InMemDicomObject>| {
+            DataElement::new(tag, VR::SQ, DataSetSequence::from(items))
+        };
+        let item =
+            |elems: Vec<DataElement<InMemDicomObject>>| InMemDicomObject::from_element_iter(elems);
+        let get = |o: &InMemDicomObject, tag: Tag| o.element(tag).unwrap().clone();
+        // Frames stored in reverse order: the reader must place them by their positions.
+        let mut pixels = Vec::new();
+        let mut per_frame = Vec::new();
+        for f in sorted.iter().rev() {
+            let o = open_file(f).unwrap();
+            pixels.extend_from_slice(&o.element(tags::PIXEL_DATA).unwrap().to_bytes().unwrap());
+            per_frame.push(item(vec![seq(
+                tags::PLANE_POSITION_SEQUENCE,
+                vec![item(vec![get(&o, tags::IMAGE_POSITION_PATIENT)])],
+            )]));
+        }
+        let mut mf = open_file(&sorted[0]).unwrap();
+        let shared = item(vec![
+            seq(
+                tags::PIXEL_MEASURES_SEQUENCE,
+                vec![item(vec![
+                    get(&mf, tags::PIXEL_SPACING),
+                    get(&mf, tags::SLICE_THICKNESS),
+                ])],
+            ),
+            seq(
+                tags::PLANE_ORIENTATION_SEQUENCE,
+                vec![item(vec![get(&mf, tags::IMAGE_ORIENTATION_PATIENT)])],
+            ),
+            seq(
+                tags::PIXEL_VALUE_TRANSFORMATION_SEQUENCE,
+                vec![item(vec![
+                    get(&mf, tags::RESCALE_INTERCEPT),
+                    get(&mf, tags::RESCALE_SLOPE),
+                    get(&mf, tags::RESCALE_TYPE),
+                ])],
+            ),
+        ]);
+        for tag in [
+            tags::IMAGE_POSITION_PATIENT,
+            tags::IMAGE_ORIENTATION_PATIENT,
+            tags::PIXEL_SPACING,
+            tags::RESCALE_INTERCEPT,
+            tags::RESCALE_SLOPE,
+            tags::RESCALE_TYPE,
+        ] {
+            mf.remove_element(tag);
+        }
+        mf.put(DataElement::new(
+            tags::NUMBER_OF_FRAMES,
+            VR::IS,
+            PrimitiveValue::from(sorted.len().to_string()),
+        ));
+        mf.put(seq(tags::SHARED_FUNCTIONAL_GROUPS_SEQUENCE, vec![shared]));
+        mf.put(seq(tags::PER_FRAME_FUNCTIONAL_GROUPS_SEQUENCE, per_frame));
+        mf.put(DataElement::new(
+            tags::PIXEL_DATA,
+            VR::OW,
+            PrimitiveValue::from(pixels),
+        ));
+        let dir = tempfile::tempdir().unwrap();
+        mf.write_to_file(dir.path().join("enhanced.dcm")).unwrap();
+        drop(tmp);
+
+        let got = read_dicom_series(dir.path(), &DicomSeriesReader::default()).unwrap();
+        assert_eq!(got.provenance.sources.len(), 1);
+        assert_eq!(got.geometry.dims, want.geometry.dims);
+        let d = (got.lps_from_index() - want.lps_from_index()).abs().max();
+        assert!(d < 1e-9, "affine differs by {d}");
+        let differing = got
+            .voxels
+            .iter()
+            .zip(&want.voxels)
+            .filter(|(a, b)| a != b)
+            .count();
+        assert_eq!(
+            differing, 0,
+            "voxels (rescale from the shared functional group)"
+        );
     }
 }

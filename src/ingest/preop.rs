@@ -6,7 +6,7 @@ use std::path::Path;
 use nalgebra::{Point3, Vector3};
 use serde::Serialize;
 
-use super::case::{PLANE_IDS, Plan, Registration, RegisteredTransform, read_json};
+use super::case::{PLANE_IDS, Plan, RegisteredTransform, Registration, read_json};
 use super::case_streams::Case;
 use super::dicom::{DicomSeriesReader, read_dicom_series};
 use super::volume::{Modality, Volume, VolumeLimits};
@@ -26,7 +26,11 @@ pub struct PreopTolerances {
 
 impl Default for PreopTolerances {
     fn default() -> Self {
-        PreopTolerances { unit_vector: 1e-6, rigid: 1e-6, on_plane_mm: 1e-3 }
+        PreopTolerances {
+            unit_vector: 1e-6,
+            rigid: 1e-6,
+            on_plane_mm: 1e-3,
+        }
     }
 }
 
@@ -41,38 +45,69 @@ pub fn read_plan(path: &Path, tol: &PreopTolerances) -> Result<Plan> {
 fn validate_plan(path: &Path, plan: &Plan, tol: &PreopTolerances) -> Result<()> {
     let bad = |what: String| Err(Error::invalid(path, what));
     if plan.frame != "CT_LPS_mm" {
-        return bad(format!("frame is {:?}; arthrocut reads plans in \"CT_LPS_mm\"", plan.frame));
+        return bad(format!(
+            "frame is {:?}; arthrocut reads plans in \"CT_LPS_mm\"",
+            plan.frame
+        ));
     }
     let mut ids: Vec<&str> = plan.planes.iter().map(|p| p.id.as_str()).collect();
     ids.sort_unstable();
     let mut want = PLANE_IDS.to_vec();
     want.sort_unstable();
     if ids != want {
-        return bad(format!("planes are {ids:?}; expected each of {PLANE_IDS:?} exactly once"));
+        return bad(format!(
+            "planes are {ids:?}; expected each of {PLANE_IDS:?} exactly once"
+        ));
     }
     for p in &plan.planes {
-        let finite = p.normal.iter().chain(&p.entry_mm).chain(&p.cut_direction).all(|v| v.is_finite())
-            && [p.offset_mm, p.resection_mm, p.cut_depth_mm].iter().all(|v| v.is_finite());
+        let finite = p
+            .normal
+            .iter()
+            .chain(&p.entry_mm)
+            .chain(&p.cut_direction)
+            .all(|v| v.is_finite())
+            && [p.offset_mm, p.resection_mm, p.cut_depth_mm]
+                .iter()
+                .all(|v| v.is_finite());
         if !finite {
             return bad(format!("plane {}: a value is not a finite number", p.id));
         }
         let n = Vector3::from(p.normal);
         let d = Vector3::from(p.cut_direction);
         if (n.norm() - 1.0).abs() > tol.unit_vector {
-            return bad(format!("plane {}: normal {:?} has length {:.9}, not 1", p.id, p.normal, n.norm()));
+            return bad(format!(
+                "plane {}: normal {:?} has length {:.9}, not 1",
+                p.id,
+                p.normal,
+                n.norm()
+            ));
         }
         if (d.norm() - 1.0).abs() > tol.unit_vector {
-            return bad(format!("plane {}: cut_direction has length {:.9}, not 1", p.id, d.norm()));
+            return bad(format!(
+                "plane {}: cut_direction has length {:.9}, not 1",
+                p.id,
+                d.norm()
+            ));
         }
         if n.dot(&d).abs() > 1e-6 {
-            return bad(format!("plane {}: cut_direction is not in the plane (n·d = {:.3e})", p.id, n.dot(&d)));
+            return bad(format!(
+                "plane {}: cut_direction is not in the plane (n·d = {:.3e})",
+                p.id,
+                n.dot(&d)
+            ));
         }
         let off = n.dot(&Vector3::from(p.entry_mm)) - p.offset_mm;
         if off.abs() > tol.on_plane_mm {
-            return bad(format!("plane {}: entry point is {off:.4} mm off the plane", p.id));
+            return bad(format!(
+                "plane {}: entry point is {off:.4} mm off the plane",
+                p.id
+            ));
         }
         if p.resection_mm < 0.0 || p.cut_depth_mm <= 0.0 {
-            return bad(format!("plane {}: resection_mm must be ≥ 0 and cut_depth_mm > 0", p.id));
+            return bad(format!(
+                "plane {}: resection_mm must be ≥ 0 and cut_depth_mm > 0",
+                p.id
+            ));
         }
     }
     for (name, l) in &plan.landmarks {
@@ -88,9 +123,14 @@ pub fn read_registration(path: &Path, tol: &PreopTolerances) -> Result<Registrat
     let reg: Registration = read_json(path)?;
     let check = |name: &str, t: &RegisteredTransform| -> Result<Pose> {
         if !(t.rms_mm.is_finite() && t.rms_mm >= 0.0) {
-            return Err(Error::invalid(path, format!("{name}.rms_mm must be a finite number ≥ 0")));
+            return Err(Error::invalid(
+                path,
+                format!("{name}.rms_mm must be a finite number ≥ 0"),
+            ));
         }
-        t.matrix.to_pose(tol.rigid).map_err(|why| Error::invalid(path, format!("{name}.matrix: {why}")))
+        t.matrix
+            .to_pose(tol.rigid)
+            .map_err(|why| Error::invalid(path, format!("{name}.matrix: {why}")))
     };
     check("femur_marker_from_ct", &reg.femur_marker_from_ct)?;
     check("tibia_marker_from_ct", &reg.tibia_marker_from_ct)?;
@@ -107,7 +147,9 @@ pub fn read_registration(path: &Path, tol: &PreopTolerances) -> Result<Registrat
 
 /// Whether an LPS point lies inside the volume (voxel centres ± half a voxel).
 pub fn contains(geometry: &VolumeGeometry, lps_mm: [f64; 3]) -> bool {
-    let Some(inv) = geometry.lps_from_index.try_inverse() else { return false };
+    let Some(inv) = geometry.lps_from_index.try_inverse() else {
+        return false;
+    };
     let p = inv.transform_point(&Point3::from(lps_mm));
     (0..3).all(|a| p[a] >= -0.5 && p[a] <= geometry.dims[a] as f64 - 0.5)
 }
@@ -167,12 +209,20 @@ pub fn read_preop(case: &Case, options: &PreopOptions) -> Result<Preop> {
     if dicom.modality.is_none() {
         dicom.modality = Some("CT".into());
     }
+    if let Some(uid) = m.imaging.as_ref().and_then(|i| i.ct_series_uid.clone()) {
+        dicom.series_uid = Some(uid);
+    }
     let (ct, mr) = rayon::join(
         || -> Result<Volume> {
             let mut ct = match (&m.files.ct_dicom, &m.files.ct_nifti) {
                 (Some(dir), _) => read_dicom_series(&case.path(dir), &dicom)?,
                 (None, Some(nii)) => super::nifti::read_nifti(&case.path(nii), &dicom.limits)?,
-                (None, None) => return Err(Error::invalid(&toml, "files: neither ct_dicom nor ct_nifti is set")),
+                (None, None) => {
+                    return Err(Error::invalid(
+                        &toml,
+                        "files: neither ct_dicom nor ct_nifti is set",
+                    ));
+                }
             };
             if ct.modality == Modality::Unknown {
                 ct.modality = Modality::Ct;
@@ -180,7 +230,9 @@ pub fn read_preop(case: &Case, options: &PreopOptions) -> Result<Preop> {
             Ok(ct)
         },
         || -> Result<Option<Volume>> {
-            let Some(rel) = &m.files.mr_nifti else { return Ok(None) };
+            let Some(rel) = &m.files.mr_nifti else {
+                return Ok(None);
+            };
             let mut mr = super::nifti::read_nifti(&case.path(rel), &VolumeLimits::default())?;
             if mr.modality == Modality::Unknown {
                 mr.modality = Modality::Mr;
@@ -195,7 +247,10 @@ pub fn read_preop(case: &Case, options: &PreopOptions) -> Result<Preop> {
         if !contains(&ct.geometry, l.position_mm) {
             return Err(Error::invalid(
                 &plan_path,
-                format!("landmark {name} at {:?} mm (LPS) lies outside the CT volume", l.position_mm),
+                format!(
+                    "landmark {name} at {:?} mm (LPS) lies outside the CT volume",
+                    l.position_mm
+                ),
             ));
         }
     }
@@ -203,7 +258,10 @@ pub fn read_preop(case: &Case, options: &PreopOptions) -> Result<Preop> {
         if !contains(&ct.geometry, p.entry_mm) {
             return Err(Error::invalid(
                 &plan_path,
-                format!("plane {}: entry point {:?} mm (LPS) lies outside the CT volume", p.id, p.entry_mm),
+                format!(
+                    "plane {}: entry point {:?} mm (LPS) lies outside the CT volume",
+                    p.id, p.entry_mm
+                ),
             ));
         }
     }
@@ -213,5 +271,11 @@ pub fn read_preop(case: &Case, options: &PreopOptions) -> Result<Preop> {
         (Some(_), Some(_)) => MrStatus::Registered,
         (Some(_), None) => MrStatus::Unregistered,
     };
-    Ok(Preop { ct, mr, mr_status, plan, registration })
+    Ok(Preop {
+        ct,
+        mr,
+        mr_status,
+        plan,
+        registration,
+    })
 }

@@ -109,7 +109,9 @@ pub struct VolumeLimits {
 
 impl Default for VolumeLimits {
     fn default() -> Self {
-        VolumeLimits { max_voxels: 1 << 31 }
+        VolumeLimits {
+            max_voxels: 1 << 31,
+        }
     }
 }
 
@@ -124,11 +126,19 @@ impl Volume {
         } else if name.ends_with(".nii") {
             ".nii"
         } else {
-            return Err(Error::invalid(path, "NIfTI output must end in .nii or .nii.gz"));
+            return Err(Error::invalid(
+                path,
+                "NIfTI output must end in .nii or .nii.gz",
+            ));
         };
-        let tmp = path.with_file_name(format!(".{}.partial-{}{ext}", &name[..name.len() - ext.len()], std::process::id()));
+        let tmp = path.with_file_name(format!(
+            ".{}.partial-{}{ext}",
+            &name[..name.len() - ext.len()],
+            std::process::id()
+        ));
         let data = crate::synth::nifti_write::NiftiData::F32(&self.voxels);
-        let written = crate::synth::nifti_write::write_nifti(&tmp, &self.geometry, data, "arthrocut volume");
+        let written =
+            crate::synth::nifti_write::write_nifti(&tmp, &self.geometry, data, "arthrocut volume");
         if let Err(e) = written {
             let _ = std::fs::remove_file(&tmp);
             return Err(e);
@@ -141,7 +151,19 @@ impl Volume {
     pub fn summary(&self) -> VolumeSummary {
         let m = self.lps_from_index();
         VolumeSummary {
-            source: self.provenance.sources.first().and_then(|p| if self.provenance.format == VolumeFormat::Dicom { p.parent() } else { Some(p.as_path()) }).map(|p| p.display().to_string()).unwrap_or_default(),
+            source: self
+                .provenance
+                .sources
+                .first()
+                .and_then(|p| {
+                    if self.provenance.format == VolumeFormat::Dicom {
+                        p.parent()
+                    } else {
+                        Some(p.as_path())
+                    }
+                })
+                .map(|p| p.display().to_string())
+                .unwrap_or_default(),
             format: self.provenance.format,
             modality: self.modality.clone(),
             dims: self.dims(),
@@ -182,18 +204,34 @@ pub struct VolumeSummary {
 
 impl std::fmt::Display for VolumeSummary {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        writeln!(f, "{:?} {:?} from {}", self.modality, self.format, self.source)?;
+        writeln!(
+            f,
+            "{:?} {:?} from {}",
+            self.modality, self.format, self.source
+        )?;
         let s = self.spacing_mm;
-        writeln!(f, "  shape {:?}, spacing {:.4} × {:.4} × {:.4} mm", self.dims, s[0], s[1], s[2])?;
+        writeln!(
+            f,
+            "  shape {:?}, spacing {:.4} × {:.4} × {:.4} mm",
+            self.dims, s[0], s[1], s[2]
+        )?;
         if let Some((lo, hi)) = self.value_range {
             writeln!(f, "  values {lo} .. {hi}")?;
         }
         if let Some(uid) = &self.series_uid {
-            writeln!(f, "  series {uid}, transfer syntax {}", self.transfer_syntax.as_deref().unwrap_or("?"))?;
+            writeln!(
+                f,
+                "  series {uid}, transfer syntax {}",
+                self.transfer_syntax.as_deref().unwrap_or("?")
+            )?;
         }
         writeln!(f, "  index → LPS (mm):")?;
         for row in &self.lps_from_index[..3] {
-            writeln!(f, "    [{:>10.4} {:>10.4} {:>10.4} {:>10.4}]", row[0], row[1], row[2], row[3])?;
+            writeln!(
+                f,
+                "    [{:>10.4} {:>10.4} {:>10.4} {:>10.4}]",
+                row[0], row[1], row[2], row[3]
+            )?;
         }
         for w in &self.warnings {
             writeln!(f, "  warning: {w}")?;

@@ -585,6 +585,7 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
             tcp_pose: "/tcp_pose".into(),
             tcp_frame: None,
         }),
+        imaging: None,
     };
     let p = dir.join("case.toml");
     std::fs::write(&p, manifest.to_toml()).at(&p)?;
