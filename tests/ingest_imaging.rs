@@ -291,3 +291,21 @@ fn nifti2_written_by_nibabel_reads_like_the_nifti1_source() {
         );
     }
 }
+
+#[test]
+fn an_mr_without_ct_from_mr_is_reported_unregistered() {
+    let tmp = tempdir();
+    copy_dir(&fixture(), tmp.path());
+    edit_json(&tmp.path().join("registration.json"), |v| {
+        v.as_object_mut().unwrap().remove("ct_from_mr");
+    });
+    let p = read_preop(&Case::open(tmp.path()).unwrap(), &PreopOptions::default()).unwrap();
+    assert_eq!(p.mr_status, MrStatus::Unregistered);
+    let r = arthrocut(&["inspect", tmp.path().to_str().unwrap()]);
+    assert!(
+        r.ok && r.stdout.contains("MR: Unregistered"),
+        "{}{}",
+        r.stdout,
+        r.stderr
+    );
+}

@@ -282,8 +282,14 @@ fn inspect(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
         print!("{v}");
     }
     println!(
-        "MR: {:?}; plan: {} planes, {} landmarks inside the CT",
-        preop.mr_status,
+        "MR: {}; plan: {} planes, {} landmarks inside the CT",
+        match preop.mr_status {
+            crate::ingest::preop::MrStatus::Absent => "none",
+            crate::ingest::preop::MrStatus::Registered =>
+                "Registered (ct_from_mr in registration.json)",
+            crate::ingest::preop::MrStatus::Unregistered =>
+                "Unregistered (no ct_from_mr in registration.json: reported, not fused)",
+        },
         preop.plan.planes.len(),
         preop.plan.landmarks.len()
     );
