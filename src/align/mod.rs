@@ -1,3 +1,8 @@
 //! Align: fits each stream's clock onto the reference clock and resamples all streams onto
-//! the 25 ms grid (`Streams` → `Timeline`). Not built yet: see the "Align" issue. The
-//! clock model it fits is [`crate::time::ClockModel`].
+//! the 25 ms grid (`Streams` → `Timeline`). Built so far: [`clock`], which fits one
+//! [`crate::time::ClockModel`] per stream from its own evidence (sync events, arrival
+//! times); the resampling onto the grid is not built yet (see the "Align" issue).
+
+pub mod clock;
+pub mod query;
+pub mod timeline;

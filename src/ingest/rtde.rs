@@ -468,6 +468,40 @@ enum Op {
     Skip(u32),
 }
 
+/// One step of the fast row path: like [`Op`], but runs of floats stored at consecutive
+/// scratch slots are one step, and the line's last cell is a separate step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum FastOp {
+    Time,
+    /// `n` float cells stored at `scratch[k..k + n]`.
+    Vals(u32, u32),
+    Do,
+    Skip(u32),
+}
+
+/// [`Op`]s as [`FastOp`]s for all cells but the last, and the last cell's step.
+fn fast_ops(ops: &[Op]) -> (Vec<FastOp>, FastOp) {
+    let mut cells: Vec<FastOp> = Vec::new();
+    for &op in ops {
+        match op {
+            Op::Time => cells.push(FastOp::Time),
+            Op::Do => cells.push(FastOp::Do),
+            Op::Val(k) => cells.push(FastOp::Vals(k, 1)),
+            Op::Skip(n) => cells.extend((0..n).map(|_| FastOp::Skip(1))),
+        }
+    }
+    let last = cells.pop().unwrap_or(FastOp::Skip(1));
+    let mut out: Vec<FastOp> = Vec::new();
+    for c in cells {
+        match (out.last_mut(), c) {
+            (Some(FastOp::Vals(k, n)), FastOp::Vals(k2, 1)) if *k + *n == k2 => *n += 1,
+            (Some(FastOp::Skip(n)), FastOp::Skip(1)) => *n += 1,
+            (_, c) => out.push(c),
+        }
+    }
+    (out, last)
+}
+
 #[derive(Debug, Clone)]
 struct Plan {
     delim: u8,
@@ -488,6 +522,9 @@ struct Plan {
     /// First scratch index of the TCP cells, and header names of the TCP group for messages.
     tcp_at: usize,
     tcp_names: String,
+    /// The fast path's steps: all cells but the last, and the last.
+    fast: Vec<FastOp>,
+    fast_last: FastOp,
 }
 
 fn header_cells(header: &[u8], delim: u8) -> Vec<String> {
@@ -648,7 +685,10 @@ impl Plan {
                 format!("`{first}`..`{last}` ({:?})", t.layout)
             })
             .unwrap_or_default();
+        let (fast, fast_last) = fast_ops(&ops);
         Ok(Plan {
+            fast,
+            fast_last,
             delim,
             ops,
             op_col,
@@ -756,7 +796,7 @@ fn parse_range(
             }
         }
         while let Some(i) = memchr::memchr(b'\n', &data[lo..]) {
-            if let Err(message) = rp.row(&data[lo..lo + i], line, false) {
+            if let Err(message) = rp.line_at(&data[lo..], i, line) {
                 return Ok(Err(PartError {
                     rel_line: line,
                     message,
@@ -931,6 +971,156 @@ fn first_non_digit(w: u64) -> usize {
     (non_digit.trailing_zeros() / 8) as usize
 }
 
+/// 10^k as `i64`, k ≤ 9 (nanosecond scales).
+const POW10_I64: [i64; 10] = [
+    1,
+    10,
+    100,
+    1_000,
+    10_000,
+    100_000,
+    1_000_000,
+    10_000_000,
+    100_000_000,
+    1_000_000_000,
+];
+
+/// The eight bytes at `b[i..]` (lowest first), if there are eight.
+#[inline(always)]
+fn load8(b: &[u8], i: usize) -> Option<u64> {
+    match b.get(i..)? {
+        [a0, a1, a2, a3, a4, a5, a6, a7, ..] => Some(u64::from_le_bytes([
+            *a0, *a1, *a2, *a3, *a4, *a5, *a6, *a7,
+        ])),
+        _ => None,
+    }
+}
+
+/// Eight ASCII digits (first digit in the lowest byte; zero bytes count as `0`) as a number:
+/// three multiply-shift steps (2, then 4, then 8 digits per lane).
+#[inline(always)]
+fn eight_digits(v: u64) -> u64 {
+    let v = ((v & 0x0F0F_0F0F_0F0F_0F0F).wrapping_mul(2561)) >> 8;
+    let v = ((v & 0x00FF_00FF_00FF_00FF).wrapping_mul(6_553_601)) >> 16;
+    ((v & 0x0000_FFFF_0000_FFFF).wrapping_mul(42_949_672_960_001)) >> 32
+}
+
+/// The value of the `k` (1..=8) low bytes of `w`, which the caller knows are digits.
+#[inline(always)]
+fn low_digits(w: u64, k: usize) -> u64 {
+    eight_digits(w << (8 * (8 - k)))
+}
+
+/// The eight bytes of `win` from `at & 15`, lowest first (the mask keeps the index provably
+/// in bounds: no check).
+#[inline(always)]
+fn win8(win: &[u8; 32], at: usize) -> u64 {
+    let at = at & 15;
+    match win[at..at + 8] {
+        [a0, a1, a2, a3, a4, a5, a6, a7] => u64::from_le_bytes([a0, a1, a2, a3, a4, a5, a6, a7]),
+        _ => 0,
+    }
+}
+
+/// Fast path of a float cell of the shape `-?D{1,7}.D{1,8}` starting at `b[i]`: the value,
+/// the end of the number and the byte there (the caller checks it is the delimiter or the
+/// line end). `None` for any other shape, or when fewer than 32 bytes follow `i`.
+///
+/// The value is `m / 10^n` with `m < 10^15 < 2^53` exact, so the division is correctly
+/// rounded: bit-identical to `str::parse::<f64>`.
+#[inline(always)]
+fn float_cell(b: &[u8], i: usize) -> Option<(f64, usize, u8)> {
+    let win: &[u8; 32] = b.get(i..i.checked_add(32)?)?.try_into().ok()?;
+    let neg = win[0] == b'-';
+    let sign = SIGNS[neg as usize];
+    let s = neg as usize;
+    let w = win8(win, s);
+    let p = first_non_digit(w);
+    if p.wrapping_sub(1) >= 7 || (w >> (8 * p)) as u8 != b'.' {
+        return None;
+    }
+    let fs = s + p + 1;
+    let f = win8(win, fs);
+    let n = first_non_digit(f);
+    if n == 0 {
+        return None;
+    }
+    let end = fs + n;
+    let term = win[end & 31];
+    let m = low_digits(w, p) * POW10_U64[n] + low_digits(f, n);
+    let v = (m as i64) as f64 / POW10[n];
+    Some((v.copysign(sign), i + end, term))
+}
+
+/// Fast path of a timestamp cell `D{1,7}.D{1,digits}` at `b[i]` (`digits` ≤ 9: decimals of
+/// ns per unit): exact integer ns, the end and the byte there. Same value as
+/// [`parse_time_ns`] (no rounding is needed when the fraction has at most `digits` digits).
+#[inline(always)]
+fn time_cell(b: &[u8], i: usize, digits: u32) -> Option<(i64, usize, u8)> {
+    let w = load8(b, i)?;
+    let p = first_non_digit(w);
+    if p.wrapping_sub(1) >= 7 || (w >> (8 * p)) as u8 != b'.' {
+        return None;
+    }
+    let fs = i + p + 1;
+    let f = load8(b, fs)?;
+    let n = first_non_digit(f);
+    let digits = digits as usize;
+    if n.wrapping_sub(1) >= 7 || n > digits || digits > 9 {
+        return None;
+    }
+    let whole = low_digits(w, p) as i64;
+    let frac = low_digits(f, n) as i64;
+    // whole < 10^7, so whole · 10^9 < 2^63.
+    let ns = whole * POW10_I64[digits] + frac * POW10_I64[digits - n];
+    Some((ns, fs + n, (f >> (8 * n)) as u8))
+}
+
+/// Fast path of an unsigned integer cell `D{1,7}` at `b[i]`: value, end, byte there.
+#[inline(always)]
+fn uint_cell(b: &[u8], i: usize) -> Option<(u32, usize, u8)> {
+    let w = load8(b, i)?;
+    let n = first_non_digit(w);
+    if n.wrapping_sub(1) >= 7 {
+        return None;
+    }
+    // < 10^7 < 2^32.
+    Some((low_digits(w, n) as u32, i + n, (w >> (8 * n)) as u8))
+}
+
+/// End of the cell starting at `b[i]` of a line of `len` bytes: the first delimiter (`splat`
+/// = the delimiter in every byte) or `len`. Branch-free when a delimiter (of this line or the
+/// next) is within 16 bytes.
+#[inline(always)]
+fn skip_cell(b: &[u8], i: usize, len: usize, splat: u64, d: u8) -> Option<usize> {
+    if let Some(
+        &[a0, a1, a2, a3, a4, a5, a6, a7, c0, c1, c2, c3, c4, c5, c6, c7, ..],
+    ) = b.get(i..)
+    {
+        let x0 = u64::from_le_bytes([a0, a1, a2, a3, a4, a5, a6, a7]) ^ splat;
+        let x1 = u64::from_le_bytes([c0, c1, c2, c3, c4, c5, c6, c7]) ^ splat;
+        // The lowest flagged byte is exact (borrows only run upwards from a zero byte).
+        let m0 = x0.wrapping_sub(ONES) & !x0 & HIGHS;
+        let m1 = x1.wrapping_sub(ONES) & !x1 & HIGHS;
+        let m = ((m1 as u128) << 64) | m0 as u128;
+        if m != 0 {
+            return Some((i + (m.trailing_zeros() / 8) as usize).min(len));
+        }
+    }
+    let line = b.get(..len)?;
+    Some(find_byte(line, i, d).map_or(len, |e| i + e))
+}
+
+/// Appends a row's cells to a column: a fixed-size copy for the common widths.
+#[inline(always)]
+fn push_cells(v: &mut Vec<f64>, s: &[f64]) {
+    match *s {
+        [a, b, c, d, e, f] => v.extend_from_slice(&[a, b, c, d, e, f]),
+        [a, b, c, d, e, f, g] => v.extend_from_slice(&[a, b, c, d, e, f, g]),
+        _ => v.extend_from_slice(s),
+    }
+}
+
 #[inline(always)]
 fn fast_f64_general(line: &[u8], mut i: usize, sign: f64) -> Option<(f64, usize)> {
     let int_start = i;
@@ -1084,6 +1274,104 @@ impl RowParser<'_> {
         }
     }
 
+    /// Parses the line `tail[..len]` (without its `\n`; `tail` runs on to the end of the
+    /// buffered data and may be read past the line). Tries [`Self::fast_row`] first; any
+    /// line it does not take (other number shapes, wrong cell counts, bad cells) goes
+    /// through [`Self::row`], which gives the same values and the messages.
+    #[inline(always)]
+    fn line_at(
+        &mut self,
+        tail: &[u8],
+        len: usize,
+        rel_line: u64,
+    ) -> std::result::Result<(), String> {
+        let l = match len.checked_sub(1).and_then(|k| tail.get(k)) {
+            Some(b'\r') => len - 1,
+            _ => len,
+        };
+        if l > 0 {
+            if let Some((t, dout)) = self.fast_row(tail, l) {
+                return self.commit(t, dout, rel_line);
+            }
+        }
+        self.row(tail.get(..len).unwrap_or(tail), rel_line, false)
+    }
+
+    /// All-or-nothing fast path for one line `b[..len]` (bytes after `len` may be read but
+    /// never belong to a cell): every cell must have a fast shape and the cell count must be
+    /// the header's. Fills `scratch` and returns the timestamp and digital outputs; `None`
+    /// leaves the line to [`Self::row`] (nothing is appended here).
+    #[inline(always)]
+    fn fast_row(&mut self, b: &[u8], len: usize) -> Option<(i64, u32)> {
+        let plan = self.plan;
+        let d = plan.delim;
+        let splat = ONES.wrapping_mul(d as u64);
+        let mut pos = 0usize;
+        let mut t = 0i64;
+        let mut dout = 0u32;
+        // Every cell but the last must end at a delimiter inside the line.
+        for &op in &plan.fast {
+            match op {
+                FastOp::Vals(k, n) => {
+                    let k = k as usize;
+                    for slot in self.scratch.get_mut(k..k + n as usize)? {
+                        let (v, e, term) = float_cell(b, pos)?;
+                        if e >= len || term != d {
+                            return None;
+                        }
+                        *slot = v;
+                        pos = e + 1;
+                    }
+                }
+                FastOp::Skip(n) => {
+                    for _ in 0..n {
+                        let e = skip_cell(b, pos, len, splat, d)?;
+                        if e >= len {
+                            return None;
+                        }
+                        pos = e + 1;
+                    }
+                }
+                FastOp::Time => {
+                    let (v, e, term) = time_cell(b, pos, plan.time_digits)?;
+                    if e >= len || term != d {
+                        return None;
+                    }
+                    t = v;
+                    pos = e + 1;
+                }
+                FastOp::Do => {
+                    let (v, e, term) = uint_cell(b, pos)?;
+                    if e >= len || term != d {
+                        return None;
+                    }
+                    dout = v;
+                    pos = e + 1;
+                }
+            }
+        }
+        // The last cell must end at the line end.
+        let e = match plan.fast_last {
+            FastOp::Vals(k, _) => {
+                let (v, e, _) = float_cell(b, pos)?;
+                *self.scratch.get_mut(k as usize)? = v;
+                e
+            }
+            FastOp::Skip(_) => skip_cell(b, pos, len, splat, d)?,
+            FastOp::Time => {
+                let (v, e, _) = time_cell(b, pos, plan.time_digits)?;
+                t = v;
+                e
+            }
+            FastOp::Do => {
+                let (v, e, _) = uint_cell(b, pos)?;
+                dout = v;
+                e
+            }
+        };
+        (e == len).then_some((t, dout))
+    }
+
     /// Parses one line (without its `\n`). `unterminated`: the last line of the file, with no
     /// line end.
     #[inline]
@@ -1204,6 +1492,14 @@ impl RowParser<'_> {
         if !at_end {
             return Err(self.count_error(line, unterminated));
         }
+        self.commit(t, dout, rel_line)
+    }
+
+    /// Checks the row's timestamp against the previous row's and appends the row (the cells
+    /// are in `scratch`).
+    #[inline(always)]
+    fn commit(&mut self, t: i64, dout: u32, rel_line: u64) -> std::result::Result<(), String> {
+        let plan = self.plan;
         if let Some(prev) = self.prev_t {
             if t <= prev {
                 let what = if t == prev {
@@ -1227,14 +1523,14 @@ impl RowParser<'_> {
         let s = &self.scratch;
         let part = &mut self.part;
         part.t.push(t);
-        part.q.extend_from_slice(&s[..j]);
+        push_cells(&mut part.q, &s[..j]);
         let mut k = j;
         if plan.has_qd {
-            part.qd.extend_from_slice(&s[k..k + j]);
+            push_cells(&mut part.qd, &s[k..k + j]);
             k += j;
         }
         if plan.has_tau {
-            part.tau.extend_from_slice(&s[k..k + j]);
+            push_cells(&mut part.tau, &s[k..k + j]);
         }
         if let Some((layout, to_mm)) = plan.tcp {
             let cells = &s[plan.tcp_at..plan.tcp_at + layout.cells()];

@@ -1,0 +1,1958 @@
+//! Clock fitting: one [`ClockModel`] per stream mapping its device clock onto the case's
+//! reference clock (the console host), estimated from the stream's own evidence and
+//! recorded as a [`ClockFit`] with its residuals and uncertainty for the case's provenance.
+//!
+//! Evidence per stream (docs/case-format.md §3 "Clocks", §7–§9):
+//!
+//! | Stream | Evidence | Physics | Estimator |
+//! |---|---|---|---|
+//! | console | — | it *is* the reference clock | identity |
+//! | tracker | console `sync` events naming an NDI frame | logged ≥ `tracker_sync_min_delay_ns` after the frame's `Time [sec]` | lower envelope |
+//! | robot | console `sync` commands ↔ digital-output edges in the RTDE log | the edge shows in the first row at or after command + [min, max] delay | feasible set (two-sided bounds), else upper envelope |
+//! | robot_mcap | `header.stamp` is the controller clock | same clock as the RTDE log | copied from `robot` |
+//! | camera | `hw_timestamp` paired with `arrival_unix_ns` | arrival ≥ capture + `camera_min_arrival_delay_ns` | lower envelope |
+//!
+//! Why envelopes and not least squares: every delay here is one-sided (a message cannot
+//! arrive before it is sent), so the observations scatter on one side of the true line.
+//! Least squares would land in the middle of the delay distribution — biased by its mean
+//! and dragged by every late message. The line under all points (Moon, Skelly & Towsley
+//! 1999: maximise the line at the mean device time subject to lying below every point, an
+//! edge of the lower convex hull) converges like 1/n instead of 1/√n and ignores late
+//! outliers. Points *below* the envelope are impossible physically (a mis-associated sync);
+//! they are gated first against a Theil–Sen fit (|residual − median| > `gate_mads` · 1.4826 ·
+//! MAD on the low side) and reported as outliers.
+//!
+//! The known minimum delays are options ([`ClockFitOptions`]); their defaults are the values
+//! docs/case-format.md states. A minimum delay that is wrong shifts the offset by the error
+//! and nothing in the data can tell (the same holds for librealsense's global time).
+//!
+//! Arithmetic is centred: device times relative to the evidence's mean device time, offsets
+//! relative to their median, in f64 — never 1.7e18 ns times a skew.
+
+use std::path::Path;
+
+use serde::Serialize;
+
+use crate::error::{Error, Result};
+use crate::ingest::case_streams::{Case, Streams};
+use crate::ingest::console::{ConsoleEvent, ConsoleLog};
+use crate::ingest::stream::{RgbdIndex, RobotStream, TimeSource, TrackingLog};
+use crate::time::{ClockModel, NS_PER_S};
+
+/// Options of the clock fits. The defaults are the delays docs/case-format.md documents.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ClockFitOptions {
+    /// Least delay between a tracker frame's `Time [sec]` and the console logging its
+    /// `sync` event, ns (§9: 0.4 ms).
+    pub tracker_sync_min_delay_ns: i64,
+    /// Least delay between a console digital-output command and the controller applying
+    /// it, ns (§9: 0.6 ms).
+    pub robot_output_min_delay_ns: i64,
+    /// Greatest such delay, ns (§9: 1.8 ms); `None` when unknown (one-sided fit).
+    pub robot_output_max_delay_ns: Option<i64>,
+    /// Least delay between an RGB-D capture and its host arrival, ns (§8: 4 ms).
+    pub camera_min_arrival_delay_ns: i64,
+    /// Modulus at which the camera's hardware timestamp wraps, ns: a fall by more than half
+    /// of it is unwrapped, any other fall is an error. RealSense hardware timestamps are
+    /// 32-bit µs counters (2^32 µs ≈ 71.6 min). `None`: every fall is an error.
+    pub camera_timestamp_modulus_ns: Option<i64>,
+    /// Fewest evidence pairs (sync events, frames) a fit accepts.
+    pub min_pairs: usize,
+    /// Outlier gate, in robust standard deviations (1.4826 · MAD) from the median residual.
+    pub gate_mads: f64,
+    /// Fits on the first and on the second half of a stream's evidence that differ by more
+    /// than this at the boundary mean the clock stepped: an error, ns.
+    pub max_step_ns: i64,
+}
+
+impl Default for ClockFitOptions {
+    fn default() -> Self {
+        ClockFitOptions {
+            tracker_sync_min_delay_ns: 400_000,
+            robot_output_min_delay_ns: 600_000,
+            robot_output_max_delay_ns: Some(1_800_000),
+            camera_min_arrival_delay_ns: 4_000_000,
+            camera_timestamp_modulus_ns: Some((1i64 << 32) * 1_000),
+            min_pairs: 3,
+            gate_mads: 5.0,
+            max_step_ns: 5_000_000,
+        }
+    }
+}
+
+/// What a clock fit was made from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Evidence {
+    /// The stream is on the reference clock.
+    Reference,
+    /// Console `sync` events naming tracker frames.
+    TrackerSyncs,
+    /// Console digital-output commands matched to output edges in the robot log.
+    RobotOutputSyncs,
+    /// Device timestamps paired with host arrival times (RGB-D `frames.csv`).
+    ArrivalTimes,
+    /// Another stream's fit, because both are stamped by the same clock.
+    SameClockAsRobot,
+}
+
+/// The estimator that produced a fit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FitMethod {
+    /// No fit: the identity.
+    Identity,
+    /// Median of pairwise slopes, median intercept (symmetric noise).
+    TheilSen,
+    /// The line under every point (one-sided positive delays).
+    LowerEnvelope,
+    /// The line over every point (the device event follows the reference one).
+    UpperEnvelope,
+    /// The centroid of the set of (offset, skew) consistent with two-sided delay bounds.
+    FeasibleSet,
+    /// Copied from another stream's fit.
+    Copied,
+}
+
+/// The outcome of one estimator on (device, reference) pairs.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct LineFit {
+    /// The fitted map (device epoch = the evidence's mean device time).
+    pub model: ClockModel,
+    /// Pairs (constraints) given.
+    pub pairs: usize,
+    /// Pairs used after gating outliers.
+    pub inliers: usize,
+    /// RMS of the inliers' residuals, ns. Theil–Sen: `t_ref − model(t_dev)`; envelope and
+    /// feasible-set fits: each constraint's slack (≥ 0; the delay beyond the minimum).
+    pub residual_rms_ns: f64,
+    /// Largest |residual| among the inliers, ns.
+    pub residual_max_ns: i64,
+    /// Uncertainty of the offset at the device epoch, ns: Theil–Sen 1 σ (from the MAD);
+    /// envelope split-half estimate (mean excess of the even/odd half fits over the full
+    /// fit, the bias of a 1/n estimator); feasible set half its offset extent (a bound when
+    /// the delay bounds hold).
+    pub offset_uncertainty_ns: f64,
+    /// Uncertainty of the skew, ppm, in the same sense.
+    pub skew_uncertainty_ppm: f64,
+}
+
+/// One stream's clock, for the case's provenance.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ClockFit {
+    /// `console`, `tracker`, `robot`, `robot_mcap` or `camera`.
+    pub stream: String,
+    /// What the fit was made from.
+    pub evidence: Evidence,
+    /// How.
+    pub method: FitMethod,
+    /// Device clock → reference clock.
+    pub model: ClockModel,
+    /// Evidence pairs (constraints) found.
+    pub pairs: usize,
+    /// Pairs used after gating.
+    pub inliers: usize,
+    /// See [`LineFit::residual_rms_ns`].
+    pub residual_rms_ns: f64,
+    /// See [`LineFit::residual_max_ns`].
+    pub residual_max_ns: i64,
+    /// See [`LineFit::offset_uncertainty_ns`].
+    pub offset_uncertainty_ns: f64,
+    /// See [`LineFit::skew_uncertainty_ppm`].
+    pub skew_uncertainty_ppm: f64,
+    /// Minimum delay subtracted from the evidence, ns.
+    pub assumed_min_delay_ns: i64,
+    /// Maximum delay assumed, ns (feasible-set fits only).
+    pub assumed_max_delay_ns: Option<i64>,
+    /// Device-time range of the evidence `[first, last]`: where the model is measured
+    /// rather than extrapolated.
+    pub device_span_ns: [i64; 2],
+    /// What else the fit found (association, counter rate, fallbacks, skipped events).
+    pub notes: Vec<String>,
+}
+
+impl ClockFit {
+    fn new(stream: &str, evidence: Evidence, method: FitMethod, fit: &LineFit) -> Self {
+        ClockFit {
+            stream: stream.into(),
+            evidence,
+            method,
+            model: fit.model,
+            pairs: fit.pairs,
+            inliers: fit.inliers,
+            residual_rms_ns: fit.residual_rms_ns,
+            residual_max_ns: fit.residual_max_ns,
+            offset_uncertainty_ns: fit.offset_uncertainty_ns,
+            skew_uncertainty_ppm: fit.skew_uncertainty_ppm,
+            assumed_min_delay_ns: 0,
+            assumed_max_delay_ns: None,
+            device_span_ns: [0, 0],
+            notes: Vec::new(),
+        }
+    }
+}
+
+/// The clocks of a case: the reference and one fit per stream present.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ClockFits {
+    /// Name of the reference clock (`console`).
+    pub reference: String,
+    /// Options the fits were made with.
+    pub options: ClockFitOptions,
+    /// One fit per stream, in the order console, tracker, robot, robot_mcap, camera.
+    pub fits: Vec<ClockFit>,
+}
+
+impl ClockFits {
+    /// The fit of `stream`.
+    pub fn get(&self, stream: &str) -> Option<&ClockFit> {
+        self.fits.iter().find(|f| f.stream == stream)
+    }
+}
+
+/// Why an estimator could not fit.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FitError {
+    /// Fewer pairs than needed.
+    #[error("{have} evidence pairs, at least {need} needed")]
+    TooFewPairs {
+        /// Pairs given (after gating).
+        have: usize,
+        /// Pairs needed.
+        need: usize,
+    },
+    /// All pairs at the same device time: no slope.
+    #[error("all evidence is at one device time, so the skew is undetermined")]
+    Degenerate,
+    /// The delay bounds contradict each other.
+    #[error("no clock model satisfies every delay bound")]
+    Infeasible,
+    /// The constraints leave the offset or skew unbounded.
+    #[error("the evidence does not bound the offset and the skew")]
+    Unbounded,
+}
+
+// --- Counter wrap-around -------------------------------------------------------------------
+
+/// A counter or timestamp that fell by less than half its modulus: it went backwards.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "value {value} at index {index} is below the previous value {previous} (not a wrap of modulus {modulus})"
+)]
+pub struct BackwardsError {
+    /// Index of the offending value.
+    pub index: usize,
+    /// The value before it.
+    pub previous: i64,
+    /// The offending (raw) value.
+    pub value: i64,
+    /// The modulus.
+    pub modulus: i64,
+}
+
+/// Unwraps a wrapping counter or timestamp into a non-decreasing sequence: a fall by more
+/// than half of `modulus` is a wrap (the unwrapped value gains `modulus`); a smaller fall is
+/// an error. Equal consecutive values are kept. `modulus` must be positive.
+pub fn unwrap_wrapping(raw: &[i64], modulus: i64) -> Result<(Vec<i64>, usize), BackwardsError> {
+    let mut out = Vec::with_capacity(raw.len());
+    let mut add = 0i64;
+    let mut wraps = 0usize;
+    for (i, &v) in raw.iter().enumerate() {
+        if i > 0 {
+            let prev = raw[i - 1];
+            if v < prev {
+                if prev - v > modulus / 2 {
+                    add += modulus;
+                    wraps += 1;
+                } else {
+                    return Err(BackwardsError {
+                        index: i,
+                        previous: prev,
+                        value: v,
+                        modulus,
+                    });
+                }
+            }
+        }
+        out.push(v + add);
+    }
+    Ok((out, wraps))
+}
+
+/// [`unwrap_wrapping`] for unsigned counters (e.g. `modulus = 1 << 32` for a u32 frame
+/// counter, `1 << 16` for a 16-bit one).
+pub fn unwrap_counter(raw: &[u64], modulus: u64) -> Result<Vec<u64>, BackwardsError> {
+    let signed: Vec<i64> = raw.iter().map(|&v| v as i64).collect();
+    unwrap_wrapping(&signed, modulus as i64).map(|(v, _)| v.into_iter().map(|x| x as u64).collect())
+}
+
+// --- Estimators ----------------------------------------------------------------------------
+
+/// Centring of a set of pairs: device times relative to `t0`, offsets relative to `y0`.
+#[derive(Debug, Clone, Copy)]
+struct Frame {
+    t0: i64,
+    y0: i64,
+}
+
+/// A line `y = c + b·u` with `y` the offset (ns, relative to `y0`) and `u` the device time
+/// (s, relative to `t0`): `b` is the skew in ns/s (= 1000 × ppm).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Line {
+    c: f64,
+    b: f64,
+}
+
+impl Line {
+    fn at(&self, u: f64) -> f64 {
+        self.c + self.b * u
+    }
+}
+
+impl Frame {
+    fn of(pairs: &[(i64, i64)]) -> Frame {
+        let n = pairs.len().max(1) as i128;
+        let t0 = (pairs.iter().map(|p| p.0 as i128).sum::<i128>() / n) as i64;
+        let mut y: Vec<i64> = pairs.iter().map(|p| p.1 - p.0).collect();
+        y.sort_unstable();
+        let y0 = y.get(y.len() / 2).copied().unwrap_or(0);
+        Frame { t0, y0 }
+    }
+
+    fn point(&self, (t, r): (i64, i64)) -> (f64, f64) {
+        (
+            (t - self.t0) as f64 / NS_PER_S as f64,
+            ((r - t) - self.y0) as f64,
+        )
+    }
+
+    fn model(&self, l: Line) -> ClockModel {
+        ClockModel {
+            device_epoch_ns: self.t0,
+            reference_epoch_ns: self.t0 + self.y0 + l.c.round() as i64,
+            skew_ppm: l.b * 1e-3,
+        }
+    }
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_unstable_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+/// Median and MAD of `v`.
+fn median_mad(v: &[f64]) -> (f64, f64) {
+    let mut w = v.to_vec();
+    let m = median(&mut w);
+    let mut d: Vec<f64> = v.iter().map(|x| (x - m).abs()).collect();
+    (m, median(&mut d))
+}
+
+/// Theil–Sen on centred points: all pairwise slopes for up to 400 points, else the pairs
+/// `(i, i + n/2)` in device-time order (long baselines, deterministic).
+fn theil_sen_line(pts: &[(f64, f64)]) -> Option<Line> {
+    let mut s: Vec<(f64, f64)> = pts.to_vec();
+    s.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+    let n = s.len();
+    let mut slopes = Vec::new();
+    if n <= 400 {
+        for i in 0..n {
+            for j in i + 1..n {
+                let du = s[j].0 - s[i].0;
+                if du > 0.0 {
+                    slopes.push((s[j].1 - s[i].1) / du);
+                }
+            }
+        }
+    } else {
+        let lag = n / 2;
+        for i in 0..n - lag {
+            let du = s[i + lag].0 - s[i].0;
+            if du > 0.0 {
+                slopes.push((s[i + lag].1 - s[i].1) / du);
+            }
+        }
+    }
+    if slopes.is_empty() {
+        return None;
+    }
+    let b = median(&mut slopes);
+    let mut icpt: Vec<f64> = s.iter().map(|p| p.1 - b * p.0).collect();
+    Some(Line {
+        c: median(&mut icpt),
+        b,
+    })
+}
+
+/// Least squares on centred points.
+fn least_squares_line(pts: &[(f64, f64)]) -> Option<Line> {
+    let n = pts.len() as f64;
+    let mu = pts.iter().map(|p| p.0).sum::<f64>() / n;
+    let my = pts.iter().map(|p| p.1).sum::<f64>() / n;
+    let sxx: f64 = pts.iter().map(|p| (p.0 - mu).powi(2)).sum();
+    if pts.len() < 2 || sxx <= 0.0 {
+        return None;
+    }
+    let sxy: f64 = pts.iter().map(|p| (p.0 - mu) * (p.1 - my)).sum();
+    let b = sxy / sxx;
+    Some(Line { c: my - b * mu, b })
+}
+
+/// The line under every point that is highest at the points' mean `u` (an edge of the lower
+/// convex hull; at a hull vertex, the mean of the two adjacent slopes).
+fn lower_hull_line(pts: &[(f64, f64)]) -> Option<Line> {
+    let mut s: Vec<(f64, f64)> = pts.to_vec();
+    s.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
+    s.dedup_by(|later, earlier| later.0 == earlier.0);
+    if s.len() < 2 {
+        return None;
+    }
+    let mean_u = pts.iter().map(|p| p.0).sum::<f64>() / pts.len() as f64;
+    let cross = |o: (f64, f64), a: (f64, f64), b: (f64, f64)| {
+        (a.0 - o.0) * (b.1 - o.1) - (a.1 - o.1) * (b.0 - o.0)
+    };
+    let mut hull: Vec<(f64, f64)> = Vec::new();
+    for &p in &s {
+        while hull.len() >= 2 && cross(hull[hull.len() - 2], hull[hull.len() - 1], p) <= 0.0 {
+            hull.pop();
+        }
+        hull.push(p);
+    }
+    let slope = |i: usize| (hull[i + 1].1 - hull[i].1) / (hull[i + 1].0 - hull[i].0);
+    let last = hull.len() - 2;
+    let mut i = hull
+        .windows(2)
+        .position(|w| w[1].0 >= mean_u)
+        .unwrap_or(last);
+    let b = if i > 0 && hull[i].0 == mean_u {
+        0.5 * (slope(i - 1) + slope(i))
+    } else if hull[i + 1].0 == mean_u && i < last {
+        i += 1;
+        0.5 * (slope(i - 1) + slope(i))
+    } else {
+        slope(i)
+    };
+    Some(Line {
+        c: hull[i].1 - b * hull[i].0,
+        b,
+    })
+}
+
+/// How residuals of a fit are signed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Side {
+    /// `t_ref − model(t_dev)`, either sign.
+    Signed,
+    /// The model lies below: slack `t_ref − model(t_dev)` ≥ 0.
+    Below,
+    /// The model lies above: slack `model(t_dev) − t_ref` ≥ 0.
+    Above,
+}
+
+/// Residual statistics of `model` over the pairs where `keep` is true.
+fn residual_stats(
+    model: &ClockModel,
+    pairs: &[(i64, i64)],
+    keep: &[bool],
+    side: Side,
+) -> (f64, i64) {
+    let mut sq = 0.0;
+    let mut max = 0i64;
+    let mut n = 0usize;
+    for (p, _) in pairs.iter().zip(keep).filter(|(_, k)| **k) {
+        let r = p.1 - model.to_reference(p.0);
+        let r = if side == Side::Above { -r } else { r };
+        sq += (r as f64).powi(2);
+        max = max.max(r.abs());
+        n += 1;
+    }
+    ((sq / n.max(1) as f64).sqrt(), max)
+}
+
+fn check_len(pairs: &[(i64, i64)], need: usize) -> Result<(), FitError> {
+    if pairs.len() < need {
+        return Err(FitError::TooFewPairs {
+            have: pairs.len(),
+            need,
+        });
+    }
+    Ok(())
+}
+
+/// Least-squares line through (device, reference) pairs — for comparison only: it is
+/// neither robust nor unbiased under one-sided delays.
+pub fn fit_least_squares(pairs: &[(i64, i64)]) -> Result<LineFit, FitError> {
+    check_len(pairs, 2)?;
+    let f = Frame::of(pairs);
+    let pts: Vec<_> = pairs.iter().map(|&p| f.point(p)).collect();
+    let l = least_squares_line(&pts).ok_or(FitError::Degenerate)?;
+    let model = f.model(l);
+    let keep = vec![true; pairs.len()];
+    let (rms, max) = residual_stats(&model, pairs, &keep, Side::Signed);
+    let sd_u = (pts.iter().map(|p| p.0 * p.0).sum::<f64>() / pts.len() as f64).sqrt();
+    let n = pairs.len() as f64;
+    Ok(LineFit {
+        model,
+        pairs: pairs.len(),
+        inliers: pairs.len(),
+        residual_rms_ns: rms,
+        residual_max_ns: max,
+        offset_uncertainty_ns: rms / n.sqrt(),
+        skew_uncertainty_ppm: rms / (n.sqrt() * sd_u) * 1e-3,
+    })
+}
+
+/// Theil–Sen fit of (device, reference) pairs with symmetric noise: residuals beyond
+/// `gate_mads` robust standard deviations of the median are gated and the fit is redone
+/// on the inliers. Uncertainties are 1 σ estimated from the inliers' MAD.
+pub fn fit_theil_sen(pairs: &[(i64, i64)], gate_mads: f64) -> Result<LineFit, FitError> {
+    check_len(pairs, 2)?;
+    let f = Frame::of(pairs);
+    let pts: Vec<_> = pairs.iter().map(|&p| f.point(p)).collect();
+    let l = theil_sen_line(&pts).ok_or(FitError::Degenerate)?;
+    let r: Vec<f64> = pts.iter().map(|p| p.1 - l.at(p.0)).collect();
+    let (med, mad) = median_mad(&r);
+    let sigma = 1.4826 * mad;
+    let keep: Vec<bool> = r
+        .iter()
+        .map(|x| sigma == 0.0 || (x - med).abs() <= gate_mads * sigma)
+        .collect();
+    let inl: Vec<(f64, f64)> = pts
+        .iter()
+        .zip(&keep)
+        .filter(|(_, k)| **k)
+        .map(|(p, _)| *p)
+        .collect();
+    let l = theil_sen_line(&inl).ok_or(FitError::Degenerate)?;
+    let model = f.model(l);
+    let (rms, max) = residual_stats(&model, pairs, &keep, Side::Signed);
+    let r: Vec<f64> = inl.iter().map(|p| p.1 - l.at(p.0)).collect();
+    let sigma = 1.4826 * median_mad(&r).1;
+    let n = inl.len() as f64;
+    let mu = inl.iter().map(|p| p.0).sum::<f64>() / n;
+    let sd_u = (inl.iter().map(|p| (p.0 - mu).powi(2)).sum::<f64>() / n).sqrt();
+    Ok(LineFit {
+        model,
+        pairs: pairs.len(),
+        inliers: inl.len(),
+        residual_rms_ns: rms,
+        residual_max_ns: max,
+        offset_uncertainty_ns: sigma * (1.0 / n + (mu / sd_u).powi(2) / n).sqrt(),
+        skew_uncertainty_ppm: sigma / (n.sqrt() * sd_u) * 1e-3,
+    })
+}
+
+/// Envelope fit (`sign` +1: under every point; −1: over every point), with low-side (for
+/// −1 high-side) outliers gated against Theil–Sen, and split-half uncertainties.
+fn envelope(pairs: &[(i64, i64)], gate_mads: f64, sign: f64) -> Result<LineFit, FitError> {
+    check_len(pairs, 2)?;
+    let f = Frame::of(pairs);
+    let pts: Vec<(f64, f64)> = pairs
+        .iter()
+        .map(|&p| {
+            let (u, y) = f.point(p);
+            (u, sign * y)
+        })
+        .collect();
+    let ts = theil_sen_line(&pts).ok_or(FitError::Degenerate)?;
+    let r: Vec<f64> = pts.iter().map(|p| p.1 - ts.at(p.0)).collect();
+    let (med, mad) = median_mad(&r);
+    let sigma = 1.4826 * mad;
+    let keep: Vec<bool> = r
+        .iter()
+        .map(|x| sigma == 0.0 || *x >= med - gate_mads * sigma)
+        .collect();
+    let mut inl: Vec<(f64, f64)> = pts
+        .iter()
+        .zip(&keep)
+        .filter(|(_, k)| **k)
+        .map(|(p, _)| *p)
+        .collect();
+    let l = lower_hull_line(&inl).ok_or(FitError::Degenerate)?;
+    // Split-half: the envelopes of the even and odd points (in device-time order).
+    inl.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+    let half = |parity: usize| -> Vec<(f64, f64)> {
+        inl.iter()
+            .enumerate()
+            .filter(|(i, _)| i % 2 == parity)
+            .map(|(_, p)| *p)
+            .collect()
+    };
+    let (mut dc, mut db, mut halves) = (0.0f64, 0.0f64, 0);
+    for parity in 0..2 {
+        if let Some(h) = lower_hull_line(&half(parity)) {
+            dc += (h.c - l.c).abs();
+            db = db.max((h.b - l.b).abs());
+            halves += 1;
+        }
+    }
+    let line = Line {
+        c: sign * l.c,
+        b: sign * l.b,
+    };
+    let model = f.model(line);
+    let side = if sign > 0.0 { Side::Below } else { Side::Above };
+    let (rms, max) = residual_stats(&model, pairs, &keep, side);
+    Ok(LineFit {
+        model,
+        pairs: pairs.len(),
+        inliers: inl.len(),
+        residual_rms_ns: rms,
+        residual_max_ns: max,
+        offset_uncertainty_ns: if halves > 0 {
+            dc / halves as f64
+        } else {
+            f64::NAN
+        },
+        skew_uncertainty_ppm: if halves > 0 { db * 1e-3 } else { f64::NAN },
+    })
+}
+
+/// The line under every (device, reference) point — for evidence whose reference time is
+/// late by a positive delay (subtract the known minimum delay from the reference times
+/// first). Points far below the bulk (a Theil–Sen residual more than `gate_mads` robust
+/// standard deviations under the median) are gated as outliers first.
+pub fn fit_lower_envelope(pairs: &[(i64, i64)], gate_mads: f64) -> Result<LineFit, FitError> {
+    envelope(pairs, gate_mads, 1.0)
+}
+
+/// The line over every (device, reference) point — for evidence whose reference time is
+/// early: the device event follows the reference event by a positive delay.
+pub fn fit_upper_envelope(pairs: &[(i64, i64)], gate_mads: f64) -> Result<LineFit, FitError> {
+    envelope(pairs, gate_mads, -1.0)
+}
+
+/// Clips the convex polygon `poly` (in (c, b)) by the half-plane `a_c·c + a_b·b ≤ g`.
+fn clip(poly: &[(f64, f64)], a_c: f64, a_b: f64, g: f64) -> Vec<(f64, f64)> {
+    let f = |p: (f64, f64)| a_c * p.0 + a_b * p.1 - g;
+    let mut out = Vec::with_capacity(poly.len() + 1);
+    for i in 0..poly.len() {
+        let p = poly[i];
+        let q = poly[(i + 1) % poly.len()];
+        let (fp, fq) = (f(p), f(q));
+        if fp <= 0.0 {
+            out.push(p);
+        }
+        if (fp < 0.0 && fq > 0.0) || (fp > 0.0 && fq < 0.0) {
+            let t = fp / (fp - fq);
+            out.push((p.0 + t * (q.0 - p.0), p.1 + t * (q.1 - p.1)));
+        }
+    }
+    out
+}
+
+const C_BOX: f64 = 1e10; // ±10 s
+const B_BOX: f64 = 1e6; // ±1000 ppm
+
+/// The convex polygon of lines `(c, b)` with `model(t) ≥ t_ref` for every `lower` pair and
+/// `model(t) ≤ t_ref` for every `upper` pair, in the centring `f`.
+fn feasible_polygon(
+    f: &Frame,
+    lower: &[(i64, i64)],
+    upper: &[(i64, i64)],
+) -> Result<Vec<(f64, f64)>, FitError> {
+    let mut poly = vec![
+        (-C_BOX, -B_BOX),
+        (C_BOX, -B_BOX),
+        (C_BOX, B_BOX),
+        (-C_BOX, B_BOX),
+    ];
+    for &p in lower {
+        let (u, y) = f.point(p);
+        poly = clip(&poly, -1.0, -u, -y);
+    }
+    for &p in upper {
+        let (u, y) = f.point(p);
+        poly = clip(&poly, 1.0, u, y);
+    }
+    if poly.len() < 3 {
+        return Err(FitError::Infeasible);
+    }
+    if poly
+        .iter()
+        .any(|p| p.0.abs() >= 0.999 * C_BOX || p.1.abs() >= 0.999 * B_BOX)
+    {
+        return Err(FitError::Unbounded);
+    }
+    Ok(poly)
+}
+
+/// Half the extent of `poly` along coordinate `k`.
+fn half_extent(poly: &[(f64, f64)], k: fn(&(f64, f64)) -> f64) -> f64 {
+    let lo = poly.iter().map(k).fold(f64::INFINITY, f64::min);
+    let hi = poly.iter().map(k).fold(f64::NEG_INFINITY, f64::max);
+    0.5 * (hi - lo)
+}
+
+/// Residual statistics over lower pairs (model above) and upper pairs (model below).
+fn two_sided_stats(model: &ClockModel, lower: &[(i64, i64)], upper: &[(i64, i64)]) -> (f64, i64) {
+    let (rms_l, max_l) = residual_stats(model, lower, &vec![true; lower.len()], Side::Above);
+    let (rms_u, max_u) = residual_stats(model, upper, &vec![true; upper.len()], Side::Below);
+    let n = (lower.len() + upper.len()).max(1) as f64;
+    let rms =
+        ((rms_l.powi(2) * lower.len() as f64 + rms_u.powi(2) * upper.len() as f64) / n).sqrt();
+    (rms, max_l.max(max_u))
+}
+
+/// Fit from two-sided bounds: every `lower` pair says `model(t_dev) ≥ t_ref`, every `upper`
+/// pair says `model(t_dev) ≤ t_ref`. The (offset, skew) set satisfying all of them is a
+/// convex polygon; the fit is its centroid and the uncertainties are half its extent.
+/// No gating: the caller removes outliers (an inconsistent pair makes the set empty).
+pub fn fit_feasible_set(lower: &[(i64, i64)], upper: &[(i64, i64)]) -> Result<LineFit, FitError> {
+    let all: Vec<(i64, i64)> = lower.iter().chain(upper).copied().collect();
+    check_len(&all, 2)?;
+    let f = Frame::of(&all);
+    let poly = feasible_polygon(&f, lower, upper)?;
+    // Area-weighted centroid, relative to the first vertex for precision.
+    let o = poly[0];
+    let (mut a2, mut cx, mut cy) = (0.0, 0.0, 0.0);
+    for i in 1..poly.len() - 1 {
+        let (p, q) = (
+            (poly[i].0 - o.0, poly[i].1 - o.1),
+            (poly[i + 1].0 - o.0, poly[i + 1].1 - o.1),
+        );
+        let w = p.0 * q.1 - q.0 * p.1;
+        a2 += w;
+        cx += w * (p.0 + q.0) / 3.0;
+        cy += w * (p.1 + q.1) / 3.0;
+    }
+    let centre = if a2.abs() > 0.0 {
+        (o.0 + cx / a2, o.1 + cy / a2)
+    } else {
+        let n = poly.len() as f64;
+        (
+            poly.iter().map(|p| p.0).sum::<f64>() / n,
+            poly.iter().map(|p| p.1).sum::<f64>() / n,
+        )
+    };
+    let model = f.model(Line {
+        c: centre.0,
+        b: centre.1,
+    });
+    let (rms, max) = two_sided_stats(&model, lower, upper);
+    Ok(LineFit {
+        model,
+        pairs: all.len(),
+        inliers: all.len(),
+        residual_rms_ns: rms,
+        residual_max_ns: max,
+        offset_uncertainty_ns: half_extent(&poly, |p| p.0),
+        skew_uncertainty_ppm: half_extent(&poly, |p| p.1) * 1e-3,
+    })
+}
+
+/// One output edge: the first device row showing the new value, the row before it, and
+/// the reference time of the command that caused it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct OutputEdge {
+    /// Device time of the first row with the new value, ns.
+    pub row_ns: i64,
+    /// Device time of the row before, ns.
+    pub row_before_ns: i64,
+    /// Reference time of the command, ns.
+    pub command_ref_ns: i64,
+}
+
+/// Posterior mean of the clock line given output edges: the output changes at
+/// `command + d`, `d` uniform in `[dmin, dmax]`, and shows in the first row at or after it
+/// (the row phase uniform over one period). So `x = model(row) − command − dmin` has the
+/// trapezoid density `U[0, dmax − dmin] ∗ U[0, period]`; its product over the edges is
+/// integrated on a grid over the feasible polygon (flat prior). Uncertainties are the
+/// posterior standard deviations. `dmax > dmin` is required.
+pub fn fit_output_edges(edges: &[OutputEdge], dmin: i64, dmax: i64) -> Result<LineFit, FitError> {
+    check_len(&edges.iter().map(|e| (e.row_ns, 0)).collect::<Vec<_>>(), 2)?;
+    let lower: Vec<(i64, i64)> = edges
+        .iter()
+        .map(|e| (e.row_ns, e.command_ref_ns + dmin))
+        .collect();
+    let upper: Vec<(i64, i64)> = edges
+        .iter()
+        .map(|e| (e.row_before_ns, e.command_ref_ns + dmax))
+        .collect();
+    let all: Vec<(i64, i64)> = lower.iter().chain(&upper).copied().collect();
+    let f = Frame::of(&all);
+    let poly = feasible_polygon(&f, &lower, &upper)?;
+    let a = (dmax - dmin) as f64;
+    if a <= 0.0 {
+        return Err(FitError::Infeasible);
+    }
+    let obs: Vec<(f64, f64, f64)> = edges
+        .iter()
+        .zip(&lower)
+        .map(|(e, &l)| {
+            let (u, y) = f.point(l);
+            (u, y, (e.row_ns - e.row_before_ns) as f64)
+        })
+        .collect();
+    let ext = |k: fn(&(f64, f64)) -> f64| {
+        let lo = poly.iter().map(k).fold(f64::INFINITY, f64::min);
+        let hi = poly.iter().map(k).fold(f64::NEG_INFINITY, f64::max);
+        (lo, hi)
+    };
+    let ((c_lo, c_hi), (b_lo, b_hi)) = (ext(|p| p.0), ext(|p| p.1));
+    const G: usize = 128;
+    let mut cells = Vec::with_capacity(G * G);
+    for i in 0..G {
+        let c = c_lo + (c_hi - c_lo) * (i as f64 + 0.5) / G as f64;
+        for j in 0..G {
+            let b = b_lo + (b_hi - b_lo) * (j as f64 + 0.5) / G as f64;
+            let mut ll = 0.0;
+            for &(u, y, p) in &obs {
+                let x = c + b * u - y;
+                let d = x.min(a).min(p).min(a + p - x);
+                if d <= 0.0 {
+                    ll = f64::NEG_INFINITY;
+                    break;
+                }
+                ll += d.ln();
+            }
+            if ll.is_finite() {
+                cells.push((c, b, ll));
+            }
+        }
+    }
+    let (c, b, sd_c, sd_b) = if cells.is_empty() {
+        // A sliver thinner than the grid: its centroid.
+        let n = poly.len() as f64;
+        (
+            poly.iter().map(|p| p.0).sum::<f64>() / n,
+            poly.iter().map(|p| p.1).sum::<f64>() / n,
+            half_extent(&poly, |p| p.0),
+            half_extent(&poly, |p| p.1),
+        )
+    } else {
+        let top = cells.iter().map(|x| x.2).fold(f64::NEG_INFINITY, f64::max);
+        let (mut w, mut mc, mut mb, mut mcc, mut mbb) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        for &(c, b, ll) in &cells {
+            let p = (ll - top).exp();
+            w += p;
+            mc += p * c;
+            mb += p * b;
+            mcc += p * c * c;
+            mbb += p * b * b;
+        }
+        let (mc, mb) = (mc / w, mb / w);
+        (
+            mc,
+            mb,
+            (mcc / w - mc * mc).max(0.0).sqrt(),
+            (mbb / w - mb * mb).max(0.0).sqrt(),
+        )
+    };
+    let model = f.model(Line { c, b });
+    let (rms, max) = two_sided_stats(&model, &lower, &upper);
+    Ok(LineFit {
+        model,
+        pairs: all.len(),
+        inliers: all.len(),
+        residual_rms_ns: rms,
+        residual_max_ns: max,
+        offset_uncertainty_ns: sd_c,
+        skew_uncertainty_ppm: sd_b * 1e-3,
+    })
+}
+
+// --- Per-stream evidence -------------------------------------------------------------------
+
+/// Fits every stream's clock of `case` with the default options.
+pub fn fit_clocks(streams: &Streams, case: &Case) -> Result<ClockFits> {
+    fit_clocks_with(streams, case, &ClockFitOptions::default())
+}
+
+/// Fits every stream's clock of `case`: one [`ClockFit`] per stream present. Too little or
+/// inconsistent evidence is an error naming the stream's file, never a guessed model.
+pub fn fit_clocks_with(
+    streams: &Streams,
+    case: &Case,
+    opts: &ClockFitOptions,
+) -> Result<ClockFits> {
+    let reference = case.manifest.clock.reference.as_str();
+    if reference != "console" {
+        return Err(Error::invalid(
+            case.path("case.toml"),
+            format!(
+                "clock.reference = {reference:?}: only \"console\" (the host clock) is supported"
+            ),
+        ));
+    }
+    let mut fits = Vec::new();
+    let identity = LineFit {
+        model: ClockModel::IDENTITY,
+        pairs: 0,
+        inliers: 0,
+        residual_rms_ns: 0.0,
+        residual_max_ns: 0,
+        offset_uncertainty_ns: 0.0,
+        skew_uncertainty_ppm: 0.0,
+    };
+    let mut console = ClockFit::new(
+        "console",
+        Evidence::Reference,
+        FitMethod::Identity,
+        &identity,
+    );
+    let ct: Vec<i64> = streams.console.events.iter().map(|e| e.t_ns).collect();
+    console.device_span_ns = [
+        ct.first().copied().unwrap_or(0),
+        ct.last().copied().unwrap_or(0),
+    ];
+    fits.push(console);
+    fits.push(fit_tracker(
+        &streams.tracking,
+        &streams.console,
+        case.manifest.clock.tracker_frame_rate_hz,
+        opts,
+    )?);
+    let robot = match &streams.robot {
+        Some(r) => Some(fit_robot(r, &streams.console, "robot", opts)?),
+        None => None,
+    };
+    if let Some(r) = &robot {
+        fits.push(r.clone());
+    }
+    if let Some(m) = &streams.robot_mcap {
+        fits.push(fit_robot_mcap(m, robot.as_ref(), &streams.console, opts)?);
+    }
+    if let Some((index, _)) = &streams.rgbd {
+        fits.push(fit_camera(index, opts)?);
+    }
+    Ok(ClockFits {
+        reference: reference.into(),
+        options: opts.clone(),
+        fits,
+    })
+}
+
+fn fit_err(path: &Path, stream: &str, e: FitError, what: &str) -> Error {
+    Error::invalid(path, format!("{stream} clock: cannot fit from {what}: {e}"))
+}
+
+fn span(pairs: &[(i64, i64)]) -> [i64; 2] {
+    [
+        pairs.iter().map(|p| p.0).min().unwrap_or(0),
+        pairs.iter().map(|p| p.0).max().unwrap_or(0),
+    ]
+}
+
+/// Fits the first and the second half of `pairs` (in device-time order) separately and
+/// compares them where they meet: a difference beyond `max_step_ns` is a clock step.
+fn check_no_step(
+    path: &Path,
+    stream: &str,
+    pairs: &[(i64, i64)],
+    opts: &ClockFitOptions,
+    fit: impl Fn(&[(i64, i64)]) -> Result<LineFit, FitError>,
+) -> Result<()> {
+    let mut s = pairs.to_vec();
+    s.sort_unstable();
+    let h = s.len() / 2;
+    if h < opts.min_pairs.max(2) || s.len() - h < opts.min_pairs.max(2) {
+        return Ok(());
+    }
+    let (Ok(a), Ok(b)) = (fit(&s[..h]), fit(&s[h..])) else {
+        return Ok(());
+    };
+    let t = s[h - 1].0 / 2 + s[h].0 / 2;
+    let d = a.model.to_reference(t) - b.model.to_reference(t);
+    if d.abs() > opts.max_step_ns {
+        return Err(Error::invalid(
+            path,
+            format!(
+                "{stream} clock: the evidence does not fit one clock model: fits on the first \
+                 and the second half differ by {:.3} ms at device time {t} ns (a clock step?)",
+                d as f64 * 1e-6
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// The tracker clock maps `Time [sec]` (the moment the tracker stamps a frame) onto the
+/// reference clock: each console `sync` naming frame `f` was logged at least
+/// `tracker_sync_min_delay_ns` after `Time(f)` on the reference clock, so the model is the
+/// lower envelope of `(Time(f), t_sync − min delay)`. It does **not** include the tracker's
+/// measurement latency (pose measured `latency_ns` before `Time`): that needs a temporal
+/// calibration against the robot and is applied separately.
+///
+/// A sync frame missing from the log (logs may keep every n-th frame) is placed from the
+/// nearest logged frame at the frame period measured from `Frame` against `Time [sec]`
+/// (checked against the nominal rate), if it is within one second of it.
+fn fit_tracker(
+    log: &TrackingLog,
+    console: &ConsoleLog,
+    rate_hz: f64,
+    opts: &ClockFitOptions,
+) -> Result<ClockFit> {
+    let path = log.source.as_path();
+    let tool = log
+        .tools
+        .iter()
+        .filter(|t| t.counter.len() == t.t_dev_ns.len())
+        .max_by_key(|t| t.len())
+        .filter(|t| t.len() >= 2)
+        .ok_or_else(|| {
+            Error::invalid(
+                path,
+                "tracker clock: no tool has a frame counter for every sample; the console \
+                 sync events name frames, so they cannot be placed",
+            )
+        })?;
+    for (i, w) in tool.counter.windows(2).enumerate() {
+        if w[1] <= w[0] || tool.t_dev_ns[i + 1] <= tool.t_dev_ns[i] {
+            return Err(Error::at_record(
+                path,
+                format!("frame {}", w[1]),
+                format!(
+                    "tracker clock: frame counter or time does not increase after frame {} \
+                     (tool {})",
+                    w[0], tool.name
+                ),
+            ));
+        }
+    }
+    // Frame counter against its nominal rate.
+    let counter_pairs: Vec<(i64, i64)> = tool
+        .counter
+        .iter()
+        .zip(&tool.t_dev_ns)
+        .map(|(&c, &t)| (c as i64, t))
+        .collect();
+    let nominal_ns = NS_PER_S as f64 / rate_hz;
+    let period_ns = {
+        let n = counter_pairs.len();
+        let lag = (n / 2).max(1);
+        let mut s: Vec<f64> = (0..n - lag)
+            .map(|i| {
+                let (a, b) = (counter_pairs[i], counter_pairs[i + lag]);
+                (b.1 - a.1) as f64 / (b.0 - a.0) as f64
+            })
+            .collect();
+        median(&mut s)
+    };
+    let rate_ppm = (period_ns / nominal_ns - 1.0) * 1e6;
+    if !(rate_ppm.abs() <= 1000.0) {
+        return Err(Error::invalid(
+            path,
+            format!(
+                "tracker clock: `Time [sec]` advances {period_ns:.1} ns per frame, {rate_ppm:+.0} ppm \
+                 from the nominal {rate_hz} Hz (clock.tracker_frame_rate_hz): the frame counter \
+                 and the time column disagree"
+            ),
+        ));
+    }
+    let max_gap = rate_hz.round().max(1.0) as u64;
+    let mut pairs = Vec::new();
+    let mut outside = 0usize;
+    for e in &console.events {
+        let ConsoleEvent::SyncTracker { frame } = e.event else {
+            continue;
+        };
+        let k = tool.counter.partition_point(|&c| c < frame);
+        let t_dev = if tool.counter.get(k) == Some(&frame) {
+            Some(tool.t_dev_ns[k])
+        } else {
+            let near = [k.checked_sub(1), (k < tool.len()).then_some(k)]
+                .into_iter()
+                .flatten()
+                .min_by_key(|&j| tool.counter[j].abs_diff(frame));
+            near.filter(|&j| tool.counter[j].abs_diff(frame) <= max_gap)
+                .map(|j| {
+                    let df = frame as f64 - tool.counter[j] as f64;
+                    tool.t_dev_ns[j] + (df * period_ns).round() as i64
+                })
+        };
+        match t_dev {
+            Some(t) => pairs.push((t, e.t_ns - opts.tracker_sync_min_delay_ns)),
+            None => outside += 1,
+        }
+    }
+    let what = format!("the tracker sync events of {}", console.source.display());
+    if pairs.len() < opts.min_pairs {
+        return Err(fit_err(
+            path,
+            "tracker",
+            FitError::TooFewPairs {
+                have: pairs.len(),
+                need: opts.min_pairs,
+            },
+            &what,
+        ));
+    }
+    let fit = fit_lower_envelope(&pairs, opts.gate_mads)
+        .map_err(|e| fit_err(path, "tracker", e, &what))?;
+    if fit.inliers < opts.min_pairs {
+        return Err(fit_err(
+            path,
+            "tracker",
+            FitError::TooFewPairs {
+                have: fit.inliers,
+                need: opts.min_pairs,
+            },
+            &what,
+        ));
+    }
+    check_no_step(path, "tracker", &pairs, opts, |p| {
+        fit_lower_envelope(p, opts.gate_mads)
+    })?;
+    let mut out = ClockFit::new(
+        "tracker",
+        Evidence::TrackerSyncs,
+        FitMethod::LowerEnvelope,
+        &fit,
+    );
+    out.assumed_min_delay_ns = opts.tracker_sync_min_delay_ns;
+    out.device_span_ns = span(&pairs);
+    out.notes.push(format!(
+        "frame counter: {period_ns:.3} ns per frame in `Time [sec]`, {rate_ppm:+.2} ppm from the nominal {rate_hz} Hz (tool {})",
+        tool.name
+    ));
+    if outside > 0 {
+        out.notes.push(format!(
+            "{outside} tracker sync events name frames more than 1 s from any logged frame (not used)"
+        ));
+    }
+    Ok(out)
+}
+
+/// Console digital-output commands matched to the output edges they caused.
+struct OutputSyncs {
+    /// `(t_dev of the first row showing the new value, t_dev of the row before, console t)`.
+    matched: Vec<(i64, i64, i64)>,
+    notes: Vec<String>,
+}
+
+/// Matches console `sync` (robot) commands to edges of the same output bit in the robot
+/// log. The association is the shift between the two sequences under which the most
+/// consecutive intervals agree (device vs reference, within two controller periods + 5 ms
+/// + 200 ppm) and the values agree; a tie is an error.
+fn match_output_syncs(robot: &RobotStream, console: &ConsoleLog) -> Result<OutputSyncs, String> {
+    if robot.digital_out.len() != robot.len() || robot.is_empty() {
+        return Err(
+            "the log has no digital-output column, so the console robot sync \
+                    events cannot be matched"
+                .into(),
+        );
+    }
+    let mut steps: Vec<i64> = robot.t_dev_ns.windows(2).map(|w| w[1] - w[0]).collect();
+    steps.sort_unstable();
+    let period = steps.get(steps.len() / 2).copied().unwrap_or(0);
+    let mut bits: Vec<u32> = Vec::new();
+    let mut cmds: Vec<(u32, i64, u8)> = Vec::new();
+    for e in &console.events {
+        if let ConsoleEvent::SyncRobot { signal, value } = &e.event {
+            let bit = signal
+                .strip_prefix("digital_out_")
+                .and_then(|b| b.parse::<u32>().ok())
+                .filter(|b| *b < 32)
+                .ok_or_else(|| format!("console sync signal {signal:?} is not digital_out_<n>"))?;
+            if !bits.contains(&bit) {
+                bits.push(bit);
+            }
+            cmds.push((bit, e.t_ns, *value));
+        }
+    }
+    let mut out = OutputSyncs {
+        matched: Vec::new(),
+        notes: Vec::new(),
+    };
+    for bit in bits {
+        // Commands that change the commanded value (a repeat causes no edge).
+        let mut syncs: Vec<(i64, u8)> = Vec::new();
+        for &(b, t, v) in &cmds {
+            if b == bit && syncs.last().is_none_or(|s| s.1 != v) {
+                syncs.push((t, v));
+            }
+        }
+        let value = |k: usize| ((robot.digital_out[k] >> bit) & 1) as u8;
+        let edges: Vec<(usize, u8)> = (1..robot.len())
+            .filter(|&k| value(k) != value(k - 1))
+            .map(|k| (k, value(k)))
+            .collect();
+        let tol = |dt: i64| 2 * period + 5_000_000 + dt.abs() / 5_000;
+        let mut best: Option<(usize, i64)> = None;
+        let mut tie = false;
+        let (ne, ns) = (edges.len() as i64, syncs.len() as i64);
+        for shift in -(ne - 1)..ns {
+            let pair = |i: i64| -> Option<(usize, i64)> {
+                let j = i + shift;
+                (j >= 0 && j < ns && i >= 0 && i < ne)
+                    .then(|| (edges[i as usize], syncs[j as usize]))
+                    .filter(|(e, s)| e.1 == s.1)
+                    .map(|(e, s)| (e.0, s.0))
+            };
+            let score = (0..ne - 1)
+                .filter(|&i| match (pair(i), pair(i + 1)) {
+                    (Some(a), Some(b)) => {
+                        let dd = robot.t_dev_ns[b.0] - robot.t_dev_ns[a.0];
+                        let dr = b.1 - a.1;
+                        (dd - dr).abs() <= tol(dr)
+                    }
+                    _ => false,
+                })
+                .count();
+            match best {
+                Some((s, _)) if score < s => {}
+                Some((s, _)) if score == s => tie = true,
+                _ => {
+                    best = Some((score, shift));
+                    tie = false;
+                }
+            }
+        }
+        let Some((score, shift)) = best.filter(|b| b.0 > 0) else {
+            out.notes.push(format!(
+                "digital_out_{bit}: {} console commands, {} edges, no consistent association",
+                syncs.len(),
+                edges.len()
+            ));
+            continue;
+        };
+        if tie {
+            return Err(format!(
+                "digital_out_{bit}: the {} console commands match the {} output edges equally \
+                 well under several shifts (ambiguous association)",
+                syncs.len(),
+                edges.len()
+            ));
+        }
+        let mut used = 0;
+        for i in 0..ne {
+            let j = i + shift;
+            if j < 0 || j >= ns {
+                continue;
+            }
+            let (e, s) = (edges[i as usize], syncs[j as usize]);
+            if e.1 != s.1 {
+                continue;
+            }
+            // Keep the pair when one of its intervals is consistent.
+            let consistent = |i2: i64| -> bool {
+                let j2 = i2 + shift;
+                if i2 < 0 || i2 >= ne || j2 < 0 || j2 >= ns {
+                    return false;
+                }
+                let (e2, s2) = (edges[i2 as usize], syncs[j2 as usize]);
+                if e2.1 != s2.1 {
+                    return false;
+                }
+                let dd = robot.t_dev_ns[e2.0] - robot.t_dev_ns[e.0];
+                let dr = s2.0 - s.0;
+                (dd - dr).abs() <= tol(dr)
+            };
+            if consistent(i - 1) || consistent(i + 1) {
+                out.matched
+                    .push((robot.t_dev_ns[e.0], robot.t_dev_ns[e.0 - 1], s.0));
+                used += 1;
+            }
+        }
+        out.notes.push(format!(
+            "digital_out_{bit}: {} console commands, {} edges, {used} matched (shift {shift}, {score} consistent intervals)",
+            syncs.len(),
+            edges.len()
+        ));
+    }
+    Ok(out)
+}
+
+/// The robot controller clock from console digital-output syncs. The new value shows in the
+/// first row at or after command + delay, delay ∈ [min, max]: so
+/// `model(t_row) ≥ t_cmd + min` and `model(t_row_before) < t_cmd + max`. With both bounds
+/// the fit is the centroid of the feasible set (after gating pairs whose bracket midpoint
+/// is a Theil–Sen outlier); with no maximum, or when the bounds contradict each other, the
+/// upper envelope of the lower bounds (noted).
+fn fit_robot(
+    robot: &RobotStream,
+    console: &ConsoleLog,
+    stream: &str,
+    opts: &ClockFitOptions,
+) -> Result<ClockFit> {
+    let path = robot.source.as_path();
+    let what = format!("the robot sync events of {}", console.source.display());
+    let syncs = match_output_syncs(robot, console)
+        .map_err(|m| Error::invalid(path, format!("{stream} clock: {m}")))?;
+    let m = &syncs.matched;
+    let too_few = |have| {
+        fit_err(
+            path,
+            stream,
+            FitError::TooFewPairs {
+                have,
+                need: opts.min_pairs,
+            },
+            &what,
+        )
+    };
+    if m.len() < opts.min_pairs {
+        return Err(too_few(m.len()));
+    }
+    let dmin = opts.robot_output_min_delay_ns;
+    let mut notes = syncs.notes.clone();
+    let mut fit = None;
+    if let Some(dmax) = opts.robot_output_max_delay_ns {
+        // Gate on the bracket midpoints (symmetric error: delay spread and one period).
+        let mids: Vec<(i64, i64)> = m
+            .iter()
+            .map(|&(t1, t0, c)| (t0 + (t1 - t0) / 2, c + (dmin + dmax) / 2))
+            .collect();
+        let ts =
+            fit_theil_sen(&mids, opts.gate_mads).map_err(|e| fit_err(path, stream, e, &what))?;
+        let r: Vec<f64> = mids
+            .iter()
+            .map(|p| (p.1 - ts.model.to_reference(p.0)) as f64)
+            .collect();
+        let (med, mad) = median_mad(&r);
+        let sigma = 1.4826 * mad;
+        let keep: Vec<usize> = (0..m.len())
+            .filter(|&i| sigma == 0.0 || (r[i] - med).abs() <= opts.gate_mads * sigma)
+            .collect();
+        let lower: Vec<(i64, i64)> = keep.iter().map(|&i| (m[i].0, m[i].2 + dmin)).collect();
+        let upper: Vec<(i64, i64)> = keep.iter().map(|&i| (m[i].1, m[i].2 + dmax)).collect();
+        match fit_feasible_set(&lower, &upper) {
+            Ok(mut f) if keep.len() >= opts.min_pairs => {
+                f.pairs = 2 * m.len();
+                fit = Some((f, FitMethod::FeasibleSet, Some(dmax)));
+            }
+            Ok(_) => return Err(too_few(keep.len())),
+            Err(e) => notes.push(format!(
+                "two-sided fit with delays [{dmin}, {dmax}] ns failed ({e}); fell back to the one-sided fit"
+            )),
+        }
+    }
+    let fit = match fit {
+        Some(f) => f,
+        None => {
+            let lower: Vec<(i64, i64)> = m.iter().map(|&(t1, _, c)| (t1, c + dmin)).collect();
+            let f = fit_upper_envelope(&lower, opts.gate_mads)
+                .map_err(|e| fit_err(path, stream, e, &what))?;
+            if f.inliers < opts.min_pairs {
+                return Err(too_few(f.inliers));
+            }
+            check_no_step(path, stream, &lower, opts, |p| {
+                fit_upper_envelope(p, opts.gate_mads)
+            })?;
+            (f, FitMethod::UpperEnvelope, None)
+        }
+    };
+    let (f, method, dmax) = fit;
+    let mut out = ClockFit::new(stream, Evidence::RobotOutputSyncs, method, &f);
+    out.assumed_min_delay_ns = dmin;
+    out.assumed_max_delay_ns = dmax;
+    out.device_span_ns = span(&m.iter().map(|p| (p.0, 0)).collect::<Vec<_>>());
+    out.notes = notes;
+    Ok(out)
+}
+
+/// The MCAP robot stream: `header.stamp` is the controller clock (docs/case-format.md §7),
+/// so it takes the RTDE log's fit; without an RTDE log it is fitted from its own digital
+/// outputs if it has them. Stamps from `log_time` are host receive times: the reference.
+fn fit_robot_mcap(
+    mcap: &RobotStream,
+    robot: Option<&ClockFit>,
+    console: &ConsoleLog,
+    opts: &ClockFitOptions,
+) -> Result<ClockFit> {
+    let span_of = |r: &RobotStream| {
+        [
+            r.t_dev_ns.first().copied().unwrap_or(0),
+            r.t_dev_ns.last().copied().unwrap_or(0),
+        ]
+    };
+    match (mcap.time_source, robot) {
+        (Some(TimeSource::LogTime), _) => {
+            let mut f = ClockFit::new(
+                "robot_mcap",
+                Evidence::Reference,
+                FitMethod::Identity,
+                &LineFit {
+                    model: ClockModel::IDENTITY,
+                    pairs: 0,
+                    inliers: 0,
+                    residual_rms_ns: 0.0,
+                    residual_max_ns: 0,
+                    offset_uncertainty_ns: 0.0,
+                    skew_uncertainty_ppm: 0.0,
+                },
+            );
+            f.device_span_ns = span_of(mcap);
+            f.notes.push(
+                "stamped with log_time (host receive time): on the reference clock, late by the transport delay".into(),
+            );
+            Ok(f)
+        }
+        (_, Some(r)) => {
+            let s = span_of(mcap);
+            let overlap = (s[1].min(r.device_span_ns[1]) - s[0].max(r.device_span_ns[0])).max(0);
+            if overlap == 0 {
+                return Err(Error::invalid(
+                    &mcap.source,
+                    format!(
+                        "robot_mcap clock: header.stamp range [{}, {}] ns does not overlap the RTDE \
+                         log's sync evidence [{}, {}] ns: not the same controller clock",
+                        s[0], s[1], r.device_span_ns[0], r.device_span_ns[1]
+                    ),
+                ));
+            }
+            let mut f = r.clone();
+            f.stream = "robot_mcap".into();
+            f.evidence = Evidence::SameClockAsRobot;
+            f.method = FitMethod::Copied;
+            f.notes = vec![
+                "header.stamp is the controller clock of the RTDE log: the robot fit is used"
+                    .into(),
+            ];
+            Ok(f)
+        }
+        (_, None) => fit_robot(mcap, console, "robot_mcap", opts),
+    }
+}
+
+/// The camera hardware clock from `(hw_timestamp, arrival − min delay)` pairs: the lower
+/// envelope (arrival = capture + a positive transport delay). Hardware timestamps that wrap
+/// at `camera_timestamp_modulus_ns` are unwrapped; any other backwards step is an error.
+fn fit_camera(index: &RgbdIndex, opts: &ClockFitOptions) -> Result<ClockFit> {
+    let path = index.source.as_path();
+    let raw: Vec<i64> = index.frames.iter().map(|f| f.t_dev_ns).collect();
+    let backwards = |e: BackwardsError| {
+        Error::at_record(
+            path,
+            format!("frame_counter {}", index.frames[e.index].counter),
+            format!(
+                "camera clock: hw_timestamp goes backwards from {} ns to {} ns",
+                e.previous, e.value
+            ),
+        )
+    };
+    let (t_dev, wraps) = match opts.camera_timestamp_modulus_ns {
+        Some(m) => unwrap_wrapping(&raw, m).map_err(backwards)?,
+        None => unwrap_wrapping(&raw, i64::MAX)
+            .map_err(|e| backwards(BackwardsError { modulus: 0, ..e }))?,
+    };
+    let pairs: Vec<(i64, i64)> = t_dev
+        .iter()
+        .zip(&index.frames)
+        .map(|(&t, f)| (t, f.arrival_ns - opts.camera_min_arrival_delay_ns))
+        .collect();
+    let what = "the hardware/arrival timestamp pairs";
+    if pairs.len() < opts.min_pairs {
+        return Err(fit_err(
+            path,
+            "camera",
+            FitError::TooFewPairs {
+                have: pairs.len(),
+                need: opts.min_pairs,
+            },
+            what,
+        ));
+    }
+    let fit =
+        fit_lower_envelope(&pairs, opts.gate_mads).map_err(|e| fit_err(path, "camera", e, what))?;
+    if fit.inliers < opts.min_pairs {
+        return Err(fit_err(
+            path,
+            "camera",
+            FitError::TooFewPairs {
+                have: fit.inliers,
+                need: opts.min_pairs,
+            },
+            what,
+        ));
+    }
+    check_no_step(path, "camera", &pairs, opts, |p| {
+        fit_lower_envelope(p, opts.gate_mads)
+    })?;
+    let mut out = ClockFit::new(
+        "camera",
+        Evidence::ArrivalTimes,
+        FitMethod::LowerEnvelope,
+        &fit,
+    );
+    out.assumed_min_delay_ns = opts.camera_min_arrival_delay_ns;
+    out.device_span_ns = span(&pairs);
+    if wraps > 0 {
+        out.notes.push(format!(
+            "hardware timestamp wrapped {wraps} times (unwrapped)"
+        ));
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use std::path::{Path, PathBuf};
+    use std::sync::OnceLock;
+
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    use super::*;
+    use crate::ingest::case_streams::read_streams;
+    use crate::ingest::console::TimedEvent;
+    use crate::synth::{Profile, SynthOptions, Truth, generate, read_truth};
+
+    const T_DEV0: i64 = 51_234_500_000_000;
+    const T_REF0: i64 = 1_772_442_840_123_456_789;
+
+    fn truth_model(skew_ppm: f64) -> ClockModel {
+        ClockModel {
+            device_epoch_ns: T_DEV0,
+            reference_epoch_ns: T_REF0,
+            skew_ppm,
+        }
+    }
+
+    /// Offset error at device time `t` (ns) and skew error (ppm) of `got` against `want`.
+    fn errors(got: &ClockModel, want: &ClockModel, t: i64) -> (i64, f64) {
+        (
+            got.to_reference(t) - want.to_reference(t),
+            got.skew_ppm - want.skew_ppm,
+        )
+    }
+
+    /// `n` pairs over `span_s` seconds, reference late by `min + Exp(mean)`.
+    fn delayed_pairs(
+        truth: &ClockModel,
+        n: usize,
+        span_s: f64,
+        min_ns: f64,
+        mean_ns: f64,
+        seed: u64,
+    ) -> Vec<(i64, i64)> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        (0..n)
+            .map(|i| {
+                let t = T_DEV0 + (i as f64 * span_s * 1e9 / n as f64) as i64;
+                let d = min_ns - (1.0 - rng.random_range(0.0..1.0f64)).ln() * mean_ns;
+                (t, truth.to_reference(t) + d as i64)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn unwrap_counter_handles_u32_and_16_bit_wraps() {
+        let m32 = 1u64 << 32;
+        let raw = [m32 - 3, m32 - 2, m32 - 1, 0, 1, 5];
+        let got = unwrap_counter(&raw, m32).unwrap();
+        assert_eq!(got, vec![m32 - 3, m32 - 2, m32 - 1, m32, m32 + 1, m32 + 5]);
+        // Two 16-bit wraps, with a gap across the second.
+        let raw = [65_530, 2, 40_000, 65_535, 10];
+        let got = unwrap_counter(&raw, 1 << 16).unwrap();
+        assert_eq!(got, vec![65_530, 65_538, 105_536, 131_071, 131_082]);
+        // A small fall is not a wrap.
+        let e = unwrap_counter(&[100, 101, 90], 1 << 16).unwrap_err();
+        assert_eq!((e.index, e.previous, e.value), (2, 101, 90));
+        // Signed timestamps with a µs-counter modulus.
+        let m = (1i64 << 32) * 1_000;
+        let (t, wraps) = unwrap_wrapping(&[m - 500_000_000, 500_000_000], m).unwrap();
+        assert_eq!((t, wraps), (vec![m - 500_000_000, m + 500_000_000], 1));
+    }
+
+    #[test]
+    fn lower_envelope_recovers_offset_and_skew_under_positive_delays_and_outliers() {
+        let truth = truth_model(-23.7);
+        let mut pairs = delayed_pairs(&truth, 80, 160.0, 0.0, 1.2e6, 1);
+        // Late outliers (a console hiccup) and one impossible early one (mis-association).
+        pairs[10].1 += 80_000_000;
+        pairs[50].1 += 250_000_000;
+        pairs[33].1 -= 16_666_667;
+        let mid = T_DEV0 + 80 * NS_PER_S;
+        let env = fit_lower_envelope(&pairs, 5.0).unwrap();
+        let (de, ds) = errors(&env.model, &truth, mid);
+        println!("envelope: offset error {de} ns, skew error {ds:.3} ppm, {env:?}");
+        assert!(de.abs() < 100_000 && ds.abs() < 2.0, "{de} ns {ds} ppm");
+        assert!(de >= 0, "the envelope can only err late: {de}");
+        assert_eq!(env.inliers, 79, "the early point is gated");
+        assert!(env.offset_uncertainty_ns > 0.0 && env.offset_uncertainty_ns < 200_000.0);
+        // Least squares lands in the middle of the delays and follows the outliers.
+        let ls = fit_least_squares(&pairs).unwrap();
+        let (le, ls_s) = errors(&ls.model, &truth, mid);
+        println!("least squares: offset error {le} ns, skew error {ls_s:.3} ppm");
+        assert!(le > 1_000_000, "{le}");
+    }
+
+    #[test]
+    fn theil_sen_resists_outliers_that_ruin_least_squares() {
+        let truth = truth_model(41.0);
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let mut pairs: Vec<(i64, i64)> = (0..60)
+            .map(|i| {
+                let t = T_DEV0 + i * 2 * NS_PER_S;
+                let noise = rng.random_range(-300_000..300_000);
+                (t, truth.to_reference(t) + noise)
+            })
+            .collect();
+        // Outliers at the end, all on one side: a lever on the least-squares slope.
+        for p in pairs.iter_mut().skip(54) {
+            p.1 += 40_000_000;
+        }
+        let mid = T_DEV0 + 60 * NS_PER_S;
+        let ts = fit_theil_sen(&pairs, 5.0).unwrap();
+        let (te, tsk) = errors(&ts.model, &truth, mid);
+        let ls = fit_least_squares(&pairs).unwrap();
+        let (le, lsk) = errors(&ls.model, &truth, mid);
+        println!(
+            "theil-sen {te} ns {tsk:.3} ppm (inliers {}); least squares {le} ns {lsk:.3} ppm",
+            ts.inliers
+        );
+        assert_eq!(ts.inliers, 54);
+        assert!(te.abs() < 150_000 && tsk.abs() < 3.0, "{te} {tsk}");
+        assert!(le.abs() > 2_000_000 && lsk.abs() > 50.0, "{le} {lsk}");
+        assert!(ts.offset_uncertainty_ns > 10_000.0 && ts.offset_uncertainty_ns < 100_000.0);
+    }
+
+    #[test]
+    fn upper_envelope_and_feasible_set_fit_a_quantised_output_edge() {
+        // Edges seen at the first 2 ms controller row at or after command + U(0.6, 1.8) ms.
+        let truth = truth_model(17.0);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let period = 2_000_000i64;
+        let (mut lower, mut upper) = (Vec::new(), Vec::new());
+        for i in 0..30 {
+            let cmd = T_REF0 + i * 5 * NS_PER_S + rng.random_range(-50_000_000..50_000_000);
+            let delay = rng.random_range(600_000..1_800_000);
+            let applied_dev = truth.to_device(cmd + delay);
+            let k = (applied_dev - T_DEV0 + period - 1).div_euclid(period);
+            let row = T_DEV0 + k * period;
+            lower.push((row, cmd + 600_000));
+            upper.push((row - period, cmd + 1_800_000));
+        }
+        let mid = T_DEV0 + 75 * NS_PER_S;
+        let up = fit_upper_envelope(&lower, 5.0).unwrap();
+        let (ue, us) = errors(&up.model, &truth, mid);
+        let fs = fit_feasible_set(&lower, &upper).unwrap();
+        let (fe, fsk) = errors(&fs.model, &truth, mid);
+        println!("upper envelope {ue} ns {us:.3} ppm; feasible set {fe} ns {fsk:.3} ppm {fs:?}");
+        assert!(
+            ue <= 0 && ue.abs() < 1_000_000,
+            "the upper envelope errs early: {ue}"
+        );
+        assert!(fe.abs() < 300_000 && fsk.abs() < 3.0, "{fe} {fsk}");
+        // The truth lies inside the feasible set's extent.
+        assert!((fe.abs() as f64) < fs.offset_uncertainty_ns + 1.0);
+        assert!(fsk.abs() < fs.skew_uncertainty_ppm);
+        // Contradictory bounds are an error, not a model.
+        let mut bad = upper.clone();
+        bad[7].1 -= 20_000_000;
+        assert_eq!(fit_feasible_set(&lower, &bad), Err(FitError::Infeasible));
+        // Lower bounds alone do not bound the model.
+        assert_eq!(fit_feasible_set(&lower, &[]), Err(FitError::Unbounded));
+    }
+
+    #[test]
+    fn estimators_refuse_degenerate_evidence() {
+        assert!(matches!(
+            fit_lower_envelope(&[(5, 10)], 5.0),
+            Err(FitError::TooFewPairs { have: 1, need: 2 })
+        ));
+        assert_eq!(
+            fit_lower_envelope(&[(5, 10), (5, 12), (5, 11)], 5.0),
+            Err(FitError::Degenerate)
+        );
+        assert_eq!(
+            fit_theil_sen(&[(5, 10), (5, 12)], 5.0),
+            Err(FitError::Degenerate)
+        );
+    }
+
+    // --- On generated cases ------------------------------------------------------------
+
+    fn fixture() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/tiny")
+    }
+
+    /// A `small` case per seed, generated once per test binary.
+    fn small_case(seed: u64) -> PathBuf {
+        static CASES: OnceLock<std::sync::Mutex<Vec<(u64, tempfile::TempDir)>>> = OnceLock::new();
+        let cases = CASES.get_or_init(Default::default);
+        let mut cases = cases.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some((_, d)) = cases.iter().find(|(s, _)| *s == seed) {
+            return d.path().join("case");
+        }
+        let dir = tempfile::Builder::new()
+            .prefix("arthrocut-clock-")
+            .tempdir()
+            .unwrap();
+        generate(
+            &dir.path().join("case"),
+            &SynthOptions::new(Profile::Small, seed),
+        )
+        .unwrap();
+        let p = dir.path().join("case");
+        cases.push((seed, dir));
+        p
+    }
+
+    fn open(dir: &Path) -> (Case, Streams, Truth) {
+        let case = Case::open(dir).unwrap();
+        let streams = read_streams(&case).unwrap();
+        (case, streams, read_truth(dir).unwrap())
+    }
+
+    /// Checks every fitted clock of a case against the generator's truth at the middle of
+    /// the stream's evidence; returns (stream, offset error ns, skew error ppm).
+    fn check_case(dir: &Path, label: &str, max_offset_ns: i64, max_skew_ppm: f64) {
+        let (case, streams, truth) = open(dir);
+        let fits = fit_clocks(&streams, &case).unwrap();
+        let names: Vec<&str> = fits.fits.iter().map(|f| f.stream.as_str()).collect();
+        assert_eq!(
+            names,
+            ["console", "tracker", "robot", "robot_mcap", "camera"]
+        );
+        assert_eq!(fits.get("console").unwrap().model, ClockModel::IDENTITY);
+        let mut failures = Vec::new();
+        for (stream, want) in [
+            ("tracker", truth.tracker.clock),
+            ("robot", truth.robot.clock),
+            ("robot_mcap", truth.robot.clock),
+            ("camera", truth.camera.clock),
+        ] {
+            let f = fits.get(stream).unwrap();
+            let mid = f.device_span_ns[0] / 2 + f.device_span_ns[1] / 2;
+            let (de, ds) = errors(&f.model, &want, mid);
+            println!(
+                "{label} {stream:>10}: offset error {:+8.1} µs, skew error {ds:+7.3} ppm \
+                 ({:?}, {}/{} pairs, unc ±{:.1} µs ±{:.2} ppm, rms {:.1} µs)",
+                de as f64 * 1e-3,
+                f.method,
+                f.inliers,
+                f.pairs,
+                f.offset_uncertainty_ns * 1e-3,
+                f.skew_uncertainty_ppm,
+                f.residual_rms_ns * 1e-3
+            );
+            if de.abs() >= max_offset_ns || ds.abs() >= max_skew_ppm {
+                failures.push(format!(
+                    "{label} {stream}: offset error {de} ns, skew error {ds:.3} ppm"
+                ));
+            }
+        }
+        assert!(failures.is_empty(), "{failures:#?}");
+        // Provenance serialises.
+        let json = serde_json::to_string(&fits).unwrap();
+        assert!(json.contains("\"lower_envelope\"") && json.contains("\"feasible_set\""));
+    }
+
+    #[test]
+    fn clocks_of_the_tiny_fixture_match_the_truth() {
+        // 30 s with 1 s syncs and 125 Hz edges: the offsets meet 1 ms; the skews are looser.
+        check_case(&fixture(), "tiny/7", 1_000_000, 15.0);
+    }
+
+    #[test]
+    fn clocks_of_small_cases_match_the_truth_within_1_ms_and_5_ppm() {
+        for seed in [3, 11] {
+            check_case(&small_case(seed), &format!("small/{seed}"), 1_000_000, 5.0);
+        }
+    }
+
+    fn sync_tracker(e: &TimedEvent) -> bool {
+        matches!(e.event, ConsoleEvent::SyncTracker { .. })
+    }
+
+    #[test]
+    fn too_few_sync_events_is_an_error_naming_the_stream() {
+        let (case, mut streams, _) = open(&fixture());
+        let mut kept = 0;
+        streams.console.events.retain(|e| {
+            if sync_tracker(e) {
+                kept += 1;
+                kept <= 2
+            } else {
+                true
+            }
+        });
+        let e = fit_clocks(&streams, &case).unwrap_err().to_string();
+        assert!(
+            e.contains("ndi_track.csv")
+                && e.contains("tracker clock")
+                && e.contains("2 evidence pairs, at least 3"),
+            "{e}"
+        );
+        // No robot syncs at all.
+        let (case, mut streams, _) = open(&fixture());
+        streams
+            .console
+            .events
+            .retain(|e| !matches!(e.event, ConsoleEvent::SyncRobot { .. }));
+        let e = fit_clocks(&streams, &case).unwrap_err().to_string();
+        assert!(
+            e.contains("rtde.csv") && e.contains("robot clock") && e.contains("at least 3"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_clock_that_jumps_is_an_error() {
+        // Camera hardware clock stepping back by 300 ms (not a wrap).
+        let (case, mut streams, _) = open(&fixture());
+        let (index, _) = streams.rgbd.as_mut().unwrap();
+        let n = index.frames.len();
+        for f in &mut index.frames[n / 2..] {
+            f.t_dev_ns -= 1_300_000_000;
+        }
+        let counter = index.frames[n / 2].counter;
+        let e = fit_clocks(&streams, &case).unwrap_err().to_string();
+        assert!(
+            e.contains("frames.csv")
+                && e.contains(&format!("frame_counter {counter}"))
+                && e.contains("backwards"),
+            "{e}"
+        );
+        // A wrap of the 32-bit µs hardware counter is unwrapped and noted.
+        let (case, mut streams, truth) = open(&fixture());
+        let m = (1i64 << 32) * 1_000;
+        let (index, _) = streams.rgbd.as_mut().unwrap();
+        let n = index.frames.len();
+        for f in &mut index.frames[n / 2..] {
+            f.t_dev_ns -= m;
+        }
+        let fits = fit_clocks(&streams, &case).unwrap();
+        let cam = fits.get("camera").unwrap();
+        assert!(
+            cam.notes.iter().any(|s| s.contains("wrapped 1 times")),
+            "{:?}",
+            cam.notes
+        );
+        let mid = cam.device_span_ns[0] / 2 + cam.device_span_ns[1] / 2;
+        let (de, _) = errors(&cam.model, &truth.camera.clock, mid);
+        assert!(de.abs() < 1_000_000, "{de}");
+        // The tracker clock stepping forward by 20 ms half-way: one model cannot fit.
+        let (case, mut streams, _) = open(&fixture());
+        let tools = &mut streams.tracking.tools;
+        let n = tools[0].t_dev_ns.len();
+        for t in tools.iter_mut() {
+            for x in &mut t.t_dev_ns[n / 2..] {
+                *x += 20_000_000;
+            }
+        }
+        let e = fit_clocks(&streams, &case).unwrap_err().to_string();
+        assert!(
+            e.contains("ndi_track.csv") && e.contains("clock step"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_reference_other_than_the_console_is_refused() {
+        let (mut case, streams, _) = open(&fixture());
+        case.manifest.clock.reference = "tracker".into();
+        let e = fit_clocks(&streams, &case).unwrap_err().to_string();
+        assert!(
+            e.contains("case.toml") && e.contains("clock.reference"),
+            "{e}"
+        );
+    }
+}
+#[cfg(test)]
+mod mc_tmp {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    #[test]
+    fn mc_compare() {
+        for (n, every_s, period) in [(30i64, 5i64, 2_000_000i64), (15, 2, 8_000_000)] {
+            let mut acc = [[0.0f64; 2]; 3];
+            let trials = 200;
+            for seed in 0..trials {
+                let truth = ClockModel {
+                    device_epoch_ns: 51_234_500_000_000,
+                    reference_epoch_ns: 1_772_442_840_123_456_789,
+                    skew_ppm: 17.0,
+                };
+                let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                let mut edges = Vec::new();
+                for i in 0..n {
+                    let cmd = truth.reference_epoch_ns
+                        + i * every_s * NS_PER_S
+                        + rng.random_range(-50_000_000..50_000_000);
+                    let delay = rng.random_range(600_000..1_800_000);
+                    let applied = truth.to_device(cmd + delay);
+                    let k = (applied - truth.device_epoch_ns + period - 1).div_euclid(period);
+                    let row = truth.device_epoch_ns + k * period;
+                    edges.push(OutputEdge {
+                        row_ns: row,
+                        row_before_ns: row - period,
+                        command_ref_ns: cmd,
+                    });
+                }
+                let mid = truth.device_epoch_ns + n * every_s * NS_PER_S / 2;
+                let lower: Vec<_> = edges
+                    .iter()
+                    .map(|e| (e.row_ns, e.command_ref_ns + 600_000))
+                    .collect();
+                let upper: Vec<_> = edges
+                    .iter()
+                    .map(|e| (e.row_before_ns, e.command_ref_ns + 1_800_000))
+                    .collect();
+                let mids: Vec<_> = edges
+                    .iter()
+                    .map(|e| (e.row_before_ns + period / 2, e.command_ref_ns + 1_200_000))
+                    .collect();
+                let fits = [
+                    fit_feasible_set(&lower, &upper).unwrap(),
+                    fit_output_edges(&edges, 600_000, 1_800_000).unwrap(),
+                    fit_theil_sen(&mids, 5.0).unwrap(),
+                ];
+                for (k, f) in fits.iter().enumerate() {
+                    let de = (f.model.to_reference(mid) - truth.to_reference(mid)) as f64;
+                    let ds = f.model.skew_ppm - truth.skew_ppm;
+                    acc[k][0] += de * de;
+                    acc[k][1] += ds * ds;
+                }
+            }
+            for (k, name) in ["centroid", "posterior", "theil-sen"].iter().enumerate() {
+                println!(
+                    "n={n} period={period}: {name:>10}: rms offset {:.1} us, rms skew {:.3} ppm",
+                    (acc[k][0] / trials as f64).sqrt() * 1e-3,
+                    (acc[k][1] / trials as f64).sqrt()
+                );
+            }
+        }
+    }
+}
+#[cfg(test)]
+mod mc_tmp2 {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    #[test]
+    fn mc_envelope() {
+        for (n, every_s) in [(30i64, 1i64), (70, 2)] {
+            let trials = 300;
+            let (mut e2, mut s2) = (0.0, 0.0);
+            for seed in 0..trials {
+                let truth = ClockModel {
+                    device_epoch_ns: 51_234_500_000_000,
+                    reference_epoch_ns: 1_772_442_840_123_456_789,
+                    skew_ppm: 17.0,
+                };
+                let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                let pairs: Vec<_> = (0..n)
+                    .map(|i| {
+                        let t = truth.device_epoch_ns + i * every_s * NS_PER_S;
+                        let d = -(1.0 - rng.random_range(0.0..1.0f64)).ln() * 1.2e6;
+                        (t, truth.to_reference(t) + d as i64)
+                    })
+                    .collect();
+                let f = fit_lower_envelope(&pairs, 5.0).unwrap();
+                let mid = truth.device_epoch_ns + n * every_s * NS_PER_S / 2;
+                let de = (f.model.to_reference(mid) - truth.to_reference(mid)) as f64;
+                let ds = f.model.skew_ppm - truth.skew_ppm;
+                e2 += de * de;
+                s2 += ds * ds;
+            }
+            println!(
+                "env n={n} every={every_s}: rms offset {:.1} us rms skew {:.3} ppm",
+                (e2 / trials as f64).sqrt() * 1e-3,
+                (s2 / trials as f64).sqrt()
+            );
+        }
+    }
+}

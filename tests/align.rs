@@ -1,0 +1,123 @@
+//! The timeline against the generator's ground truth: with the true clocks, every valid
+//! interpolated tool pose equals the analytic scenario pose at the grid time, no step inside
+//! an injected dropout is valid, and every motion command lands on exactly one step.
+
+mod common;
+
+use std::path::Path;
+
+use arthrocut::align::timeline::{AlignClocks, AlignOptions, build_timeline};
+use arthrocut::ingest::case::read_json;
+use arthrocut::ingest::case_streams::{Case, read_streams};
+use arthrocut::synth::{self, tracking::Dropout};
+use common::*;
+use nalgebra::{Quaternion, UnitQuaternion};
+
+fn true_clocks(truth: &synth::Truth) -> AlignClocks {
+    AlignClocks {
+        tracker: truth.tracker.clock,
+        tracker_latency_ns: truth.tracker.latency_ns,
+        robot: truth.robot.clock,
+        camera: truth.camera.clock,
+    }
+}
+
+fn check_case(dir: &Path, max_mm: f64, max_deg: f64) {
+    let case = Case::open(dir).unwrap();
+    let streams = read_streams(&case).unwrap();
+    let truth = synth::read_truth(dir).unwrap();
+    let tl = build_timeline(
+        &case,
+        &streams,
+        &true_clocks(&truth),
+        &AlignOptions::default(),
+    )
+    .unwrap();
+    assert!(tl.grid.len > 100, "{:?}", tl.grid);
+
+    let dropouts: Vec<Dropout> = read_json(&dir.join("ground_truth/dropouts.json")).unwrap();
+    for col in [&tl.end_effector, &tl.femur, &tl.tibia] {
+        let spec = truth.tools.iter().find(|t| t.name == col.name).unwrap();
+        let (mut worst_mm, mut worst_deg, mut valid) = (0f64, 0f64, 0usize);
+        for k in 0..tl.grid.len {
+            if !col.valid[k] {
+                continue;
+            }
+            valid += 1;
+            let want = truth
+                .scenario
+                .tracker_from_tool(spec.role, tl.grid.t(k) - truth.reference_start_ns);
+            let p = col.translation_mm[k];
+            let d = (want.translation.vector - nalgebra::Vector3::from(p)).norm();
+            let q = col.rotation_wxyz[k];
+            let got = UnitQuaternion::from_quaternion(Quaternion::new(q[0], q[1], q[2], q[3]));
+            worst_mm = worst_mm.max(d);
+            worst_deg = worst_deg.max(got.angle_to(&want.rotation).to_degrees());
+        }
+        eprintln!(
+            "{}: {valid}/{} valid steps, worst {worst_mm:.4} mm, {worst_deg:.4}°",
+            col.name, tl.grid.len
+        );
+        assert!(
+            worst_mm <= max_mm && worst_deg <= max_deg,
+            "{}: {worst_mm} mm {worst_deg}°",
+            col.name
+        );
+        // No step inside a dropout is valid.
+        for d in dropouts.iter().filter(|d| d.tool == col.name) {
+            let (a, b) = (
+                truth.tracker.measured_ref_ns(d.first_frame),
+                truth.tracker.measured_ref_ns(d.last_frame),
+            );
+            for k in 0..tl.grid.len {
+                if (a..=b).contains(&tl.grid.t(k)) {
+                    assert!(
+                        !col.valid[k],
+                        "{} step {k} inside dropout {d:?} is valid",
+                        col.name
+                    );
+                }
+            }
+        }
+    }
+    // Robot rows cover the grid; each command inside the grid is on exactly one step.
+    assert!(tl.robot_valid.iter().all(|&v| v));
+    let inside = streams
+        .console
+        .commands()
+        .filter(|(e, _)| {
+            e.t_ns >= tl.grid.t(0) - tl.grid.step_ns / 2
+                && e.t_ns < tl.grid.t(tl.grid.len - 1) + tl.grid.step_ns / 2
+        })
+        .count();
+    assert_eq!(tl.command.iter().flatten().count(), inside);
+    assert!(tl.phase_plane.iter().any(|p| p.is_some()));
+}
+
+#[test]
+fn noise_free_timeline_matches_the_true_poses() {
+    // 0.05 mm / 0.02° beyond the tracker's own noise (issue "Align"), on the `small` profile's
+    // surgical pace. Linear translation between 60 Hz frames errs by a·Δt²/8: the `tiny`
+    // profile compresses the surgery into 30 s (accelerations near 2 m/s²), so it gets a
+    // bound that says so.
+    let tmp = tempdir();
+    let case = tmp.path().join("small");
+    let r = arthrocut(&[
+        "synth",
+        "--out",
+        case.to_str().unwrap(),
+        "--profile",
+        "small",
+        "--seed",
+        "3",
+        "--noise-free",
+    ]);
+    assert!(r.ok, "{}", r.stderr);
+    check_case(&case, 0.05, 0.02);
+    check_case(noise_free_case(), 0.1, 0.03);
+}
+
+#[test]
+fn fixture_timeline_stays_within_the_tracker_noise() {
+    check_case(&fixture(), 1.0, 0.5);
+}
