@@ -9,6 +9,7 @@ use std::path::Path;
 use arthrocut::align::timeline::{AlignClocks, AlignOptions, build_timeline};
 use arthrocut::ingest::case::read_json;
 use arthrocut::ingest::case_streams::{Case, read_streams};
+use arthrocut::ingest::preop::{read_plan, read_registration};
 use arthrocut::synth::{self, tracking::Dropout};
 use common::*;
 use nalgebra::{Quaternion, UnitQuaternion};
@@ -26,9 +27,17 @@ fn check_case(dir: &Path, max_mm: f64, max_deg: f64) {
     let case = Case::open(dir).unwrap();
     let streams = read_streams(&case).unwrap();
     let truth = synth::read_truth(dir).unwrap();
+    let plan = read_plan(&case.path(&case.manifest.files.plan), &Default::default()).unwrap();
+    let reg = read_registration(
+        &case.path(&case.manifest.files.registration),
+        &Default::default(),
+    )
+    .unwrap();
     let tl = build_timeline(
         &case,
         &streams,
+        &plan,
+        &reg,
         &true_clocks(&truth),
         &AlignOptions::default(),
     )
@@ -80,6 +89,43 @@ fn check_case(dir: &Path, max_mm: f64, max_deg: f64) {
             }
         }
     }
+    // The blade against the active plane, against the same quantity from the true poses.
+    let pose = |t: &arthrocut::ingest::case::RegisteredTransform| t.matrix.to_pose(1e-6).unwrap();
+    let (mut worst_mm, mut worst_deg, mut steps) = (0f64, 0f64, 0usize);
+    for (k, bp) in tl.blade_plane.iter().enumerate() {
+        let Some(bp) = bp else { continue };
+        let plane = plan.planes.iter().find(|p| p.id == bp.plane).unwrap();
+        let (role, marker_from_ct) = match plane.bone {
+            arthrocut::ingest::case::Bone::Femur => (
+                synth::scenario::ToolRole::Femur,
+                pose(&reg.femur_marker_from_ct),
+            ),
+            arthrocut::ingest::case::Bone::Tibia => (
+                synth::scenario::ToolRole::Tibia,
+                pose(&reg.tibia_marker_from_ct),
+            ),
+        };
+        let t = tl.grid.t(k) - truth.reference_start_ns;
+        let bone = truth.scenario.tracker_from_tool(role, t);
+        let ee = truth
+            .scenario
+            .tracker_from_tool(synth::scenario::ToolRole::EndEffector, t);
+        let ct_from_blade =
+            (bone * marker_from_ct).inverse() * ee * pose(&reg.blade_from_ee_marker).inverse();
+        let (d, a) = arthrocut::align::timeline::blade_against_plane(&ct_from_blade, plane);
+        worst_mm = worst_mm.max((d - bp.distance_mm).abs());
+        worst_deg = worst_deg.max((a - bp.angle_deg).abs());
+        steps += 1;
+    }
+    eprintln!(
+        "blade vs plane: {steps} steps, worst |Δd| {worst_mm:.4} mm, |Δangle| {worst_deg:.4}°"
+    );
+    assert!(steps > 50);
+    assert!(
+        worst_mm <= 2.0 * max_mm && worst_deg <= 2.5 * max_deg,
+        "{worst_mm} mm {worst_deg}°"
+    );
+
     // Robot rows cover the grid; each command inside the grid is on exactly one step.
     assert!(tl.robot_valid.iter().all(|&v| v));
     let inside = streams

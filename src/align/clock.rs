@@ -8,7 +8,7 @@
 //! |---|---|---|---|
 //! | console | — | it *is* the reference clock | identity |
 //! | tracker | console `sync` events naming an NDI frame | logged ≥ `tracker_sync_min_delay_ns` after the frame's `Time [sec]` | lower envelope |
-//! | robot | console `sync` commands ↔ digital-output edges in the RTDE log | the edge shows in the first row at or after command + [min, max] delay | feasible set (two-sided bounds), else upper envelope |
+//! | robot | console `sync` commands ↔ digital-output edges in the RTDE log | the edge shows in the first row at or after command + [min, max] delay | posterior mean over the feasible set, else upper envelope |
 //! | robot_mcap | `header.stamp` is the controller clock | same clock as the RTDE log | copied from `robot` |
 //! | camera | `hw_timestamp` paired with `arrival_unix_ns` | arrival ≥ capture + `camera_min_arrival_delay_ns` | lower envelope |
 //!
@@ -110,6 +110,8 @@ pub enum FitMethod {
     UpperEnvelope,
     /// The centroid of the set of (offset, skew) consistent with two-sided delay bounds.
     FeasibleSet,
+    /// The posterior mean over that set for output edges (uniform delay, uniform row phase).
+    OutputEdgePosterior,
     /// Copied from another stream's fit.
     Copied,
 }
@@ -129,9 +131,10 @@ pub struct LineFit {
     /// Largest |residual| among the inliers, ns.
     pub residual_max_ns: i64,
     /// Uncertainty of the offset at the device epoch, ns: Theil–Sen 1 σ (from the MAD);
-    /// envelope split-half estimate (mean excess of the even/odd half fits over the full
-    /// fit, the bias of a 1/n estimator); feasible set half its offset extent (a bound when
-    /// the delay bounds hold).
+    /// envelope: the larger of the split-half spread (even/odd half fits against the full
+    /// fit) and the rms error an exponential delay tail of the observed mean slack gives
+    /// (2.3·m/n; skew 7·m/(n·span), from simulation); feasible set: half its extent (a
+    /// bound when the delay bounds hold); output edges: the posterior standard deviation.
     pub offset_uncertainty_ns: f64,
     /// Uncertainty of the skew, ppm, in the same sense.
     pub skew_uncertainty_ppm: f64,
@@ -594,6 +597,17 @@ fn envelope(pairs: &[(i64, i64)], gate_mads: f64, sign: f64) -> Result<LineFit, 
             halves += 1;
         }
     }
+    // The same errors for an exponential delay tail of the observed mean slack, from
+    // simulation: offset ≈ 2.3·m/n, skew ≈ 7·m/(n·span).
+    let n = inl.len() as f64;
+    let m = inl.iter().map(|p| p.1 - l.at(p.0)).sum::<f64>() / n;
+    let span_s = inl.last().map_or(0.0, |p| p.0) - inl.first().map_or(0.0, |p| p.0);
+    let tail_c = 2.3 * m / n;
+    let tail_b = if span_s > 0.0 {
+        7.0 * m / (n * span_s)
+    } else {
+        f64::INFINITY
+    };
     let line = Line {
         c: sign * l.c,
         b: sign * l.b,
@@ -608,11 +622,11 @@ fn envelope(pairs: &[(i64, i64)], gate_mads: f64, sign: f64) -> Result<LineFit, 
         residual_rms_ns: rms,
         residual_max_ns: max,
         offset_uncertainty_ns: if halves > 0 {
-            dc / halves as f64
+            (dc / halves as f64).max(tail_c)
         } else {
-            f64::NAN
+            tail_c
         },
-        skew_uncertainty_ppm: if halves > 0 { db * 1e-3 } else { f64::NAN },
+        skew_uncertainty_ppm: db.max(tail_b) * 1e-3,
     })
 }
 
@@ -1037,6 +1051,24 @@ fn fit_tracker(
             .collect();
         median(&mut s)
     };
+    // `Time [sec]` is locked to the frame counter: a jump against it is a clock step.
+    let (c0, t0) = counter_pairs[0];
+    let off = |(c, t): (i64, i64)| (t - t0) as f64 - (c - c0) as f64 * period_ns;
+    for w in counter_pairs.windows(2) {
+        let jump = off(w[1]) - off(w[0]);
+        if jump.abs() > 0.5 * period_ns {
+            return Err(Error::at_record(
+                path,
+                format!("frame {}", w[1].0),
+                format!(
+                    "tracker clock: `Time [sec]` jumps by {:+.3} ms against the frame counter \
+                     after frame {} (a clock step)",
+                    jump * 1e-6,
+                    w[0].0
+                ),
+            ));
+        }
+    }
     let rate_ppm = (period_ns / nominal_ns - 1.0) * 1e6;
     if !(rate_ppm.abs() <= 1000.0) {
         return Err(Error::invalid(
@@ -1265,9 +1297,14 @@ fn match_output_syncs(robot: &RobotStream, console: &ConsoleLog) -> Result<Outpu
 /// The robot controller clock from console digital-output syncs. The new value shows in the
 /// first row at or after command + delay, delay ∈ [min, max]: so
 /// `model(t_row) ≥ t_cmd + min` and `model(t_row_before) < t_cmd + max`. With both bounds
-/// the fit is the centroid of the feasible set (after gating pairs whose bracket midpoint
-/// is a Theil–Sen outlier); with no maximum, or when the bounds contradict each other, the
+/// the fit is [`fit_output_edges`] (after gating edges whose bracket midpoint is a
+/// Theil–Sen outlier); with no maximum, or when the bounds contradict each other, the
 /// upper envelope of the lower bounds (noted).
+///
+/// The evidence is thin: at 500 Hz with 5 s syncs a 150 s case gives ~30 edges, each
+/// placing the clock only within delay spread + one period (3.2 ms), so the skew is known
+/// to ~3 ppm rms (simulated); the MCAP `log_time` of every sample would pin it far better,
+/// but [`RobotStream`] does not carry it.
 fn fit_robot(
     robot: &RobotStream,
     console: &ConsoleLog,
@@ -1313,12 +1350,18 @@ fn fit_robot(
         let keep: Vec<usize> = (0..m.len())
             .filter(|&i| sigma == 0.0 || (r[i] - med).abs() <= opts.gate_mads * sigma)
             .collect();
-        let lower: Vec<(i64, i64)> = keep.iter().map(|&i| (m[i].0, m[i].2 + dmin)).collect();
-        let upper: Vec<(i64, i64)> = keep.iter().map(|&i| (m[i].1, m[i].2 + dmax)).collect();
-        match fit_feasible_set(&lower, &upper) {
+        let edges: Vec<OutputEdge> = keep
+            .iter()
+            .map(|&i| OutputEdge {
+                row_ns: m[i].0,
+                row_before_ns: m[i].1,
+                command_ref_ns: m[i].2,
+            })
+            .collect();
+        match fit_output_edges(&edges, dmin, dmax) {
             Ok(mut f) if keep.len() >= opts.min_pairs => {
                 f.pairs = 2 * m.len();
-                fit = Some((f, FitMethod::FeasibleSet, Some(dmax)));
+                fit = Some((f, FitMethod::OutputEdgePosterior, Some(dmax)));
             }
             Ok(_) => return Err(too_few(keep.len())),
             Err(e) => notes.push(format!(
@@ -1608,39 +1651,66 @@ mod tests {
     }
 
     #[test]
-    fn upper_envelope_and_feasible_set_fit_a_quantised_output_edge() {
+    fn output_edges_fit_a_quantised_edge_better_than_one_sided_bounds() {
         // Edges seen at the first 2 ms controller row at or after command + U(0.6, 1.8) ms.
         let truth = truth_model(17.0);
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let period = 2_000_000i64;
-        let (mut lower, mut upper) = (Vec::new(), Vec::new());
+        let mut edges = Vec::new();
         for i in 0..30 {
             let cmd = T_REF0 + i * 5 * NS_PER_S + rng.random_range(-50_000_000..50_000_000);
             let delay = rng.random_range(600_000..1_800_000);
             let applied_dev = truth.to_device(cmd + delay);
             let k = (applied_dev - T_DEV0 + period - 1).div_euclid(period);
             let row = T_DEV0 + k * period;
-            lower.push((row, cmd + 600_000));
-            upper.push((row - period, cmd + 1_800_000));
+            edges.push(OutputEdge {
+                row_ns: row,
+                row_before_ns: row - period,
+                command_ref_ns: cmd,
+            });
         }
+        let lower: Vec<(i64, i64)> = edges
+            .iter()
+            .map(|e| (e.row_ns, e.command_ref_ns + 600_000))
+            .collect();
+        let upper: Vec<(i64, i64)> = edges
+            .iter()
+            .map(|e| (e.row_before_ns, e.command_ref_ns + 1_800_000))
+            .collect();
         let mid = T_DEV0 + 75 * NS_PER_S;
         let up = fit_upper_envelope(&lower, 5.0).unwrap();
         let (ue, us) = errors(&up.model, &truth, mid);
         let fs = fit_feasible_set(&lower, &upper).unwrap();
         let (fe, fsk) = errors(&fs.model, &truth, mid);
-        println!("upper envelope {ue} ns {us:.3} ppm; feasible set {fe} ns {fsk:.3} ppm {fs:?}");
-        assert!(
-            ue <= 0 && ue.abs() < 1_000_000,
-            "the upper envelope errs early: {ue}"
+        let pm = fit_output_edges(&edges, 600_000, 1_800_000).unwrap();
+        let (pe, psk) = errors(&pm.model, &truth, mid);
+        println!(
+            "upper envelope {ue} ns {us:.3} ppm; feasible-set centroid {fe} ns {fsk:.3} ppm; \
+             posterior {pe} ns {psk:.3} ppm ±{:.1} µs ±{:.2} ppm",
+            pm.offset_uncertainty_ns * 1e-3,
+            pm.skew_uncertainty_ppm
         );
-        assert!(fe.abs() < 300_000 && fsk.abs() < 3.0, "{fe} {fsk}");
-        // The truth lies inside the feasible set's extent.
-        assert!((fe.abs() as f64) < fs.offset_uncertainty_ns + 1.0);
-        assert!(fsk.abs() < fs.skew_uncertainty_ppm);
+        assert!(
+            ue < -100_000,
+            "the upper envelope errs early by the unseen delay: {ue}"
+        );
+        assert!(pe.abs() < 300_000 && psk.abs() < 8.0, "{pe} {psk}");
+        assert!(pe.abs() < ue.abs());
+        assert!((pe.abs() as f64) < 3.0 * pm.offset_uncertainty_ns);
+        assert!(psk.abs() < 3.0 * pm.skew_uncertainty_ppm);
+        // The truth lies inside the feasible set.
+        assert!((fe.abs() as f64) < 2.0 * fs.offset_uncertainty_ns);
+        assert!(fsk.abs() < 2.0 * fs.skew_uncertainty_ppm);
         // Contradictory bounds are an error, not a model.
         let mut bad = upper.clone();
         bad[7].1 -= 20_000_000;
         assert_eq!(fit_feasible_set(&lower, &bad), Err(FitError::Infeasible));
+        let mut bad = edges.clone();
+        bad[7].command_ref_ns += 20_000_000;
+        assert_eq!(
+            fit_output_edges(&bad, 600_000, 1_800_000),
+            Err(FitError::Infeasible)
+        );
         // Lower bounds alone do not bound the model.
         assert_eq!(fit_feasible_set(&lower, &[]), Err(FitError::Unbounded));
     }
@@ -1727,7 +1797,10 @@ mod tests {
                 f.skew_uncertainty_ppm,
                 f.residual_rms_ns * 1e-3
             );
-            if de.abs() >= max_offset_ns || ds.abs() >= max_skew_ppm {
+            // The stated uncertainty must be honest too (3 σ, or the bound it states).
+            let honest = (de.abs() as f64) < 3.0 * f.offset_uncertainty_ns + 2_000.0
+                && ds.abs() < 3.0 * f.skew_uncertainty_ppm + 0.05;
+            if de.abs() >= max_offset_ns || ds.abs() >= max_skew_ppm || !honest {
                 failures.push(format!(
                     "{label} {stream}: offset error {de} ns, skew error {ds:.3} ppm"
                 ));
@@ -1736,13 +1809,17 @@ mod tests {
         assert!(failures.is_empty(), "{failures:#?}");
         // Provenance serialises.
         let json = serde_json::to_string(&fits).unwrap();
-        assert!(json.contains("\"lower_envelope\"") && json.contains("\"feasible_set\""));
+        assert!(
+            json.contains("\"lower_envelope\"") && json.contains("\"output_edge_posterior\""),
+            "{json}"
+        );
     }
 
     #[test]
     fn clocks_of_the_tiny_fixture_match_the_truth() {
-        // 30 s with 1 s syncs and 125 Hz edges: the offsets meet 1 ms; the skews are looser.
-        check_case(&fixture(), "tiny/7", 1_000_000, 15.0);
+        // 30 s with 1 s syncs, 125 Hz edges and 24 camera frames: the offsets meet 1 ms, but
+        // the skews are known only to ~10 (tracker), ~30 (camera) and ~60 ppm (robot) rms.
+        check_case(&fixture(), "tiny/7", 1_000_000, 100.0);
     }
 
     #[test]
@@ -1832,9 +1909,25 @@ mod tests {
                 *x += 20_000_000;
             }
         }
+        let frame = streams.tracking.tools[0].counter[n / 2];
         let e = fit_clocks(&streams, &case).unwrap_err().to_string();
         assert!(
-            e.contains("ndi_track.csv") && e.contains("clock step"),
+            e.contains("ndi_track.csv")
+                && e.contains(&format!("frame {frame}"))
+                && e.contains("jumps by +20.000 ms")
+                && e.contains("clock step"),
+            "{e}"
+        );
+        // The camera clock stepping forward by 20 ms: the halves disagree.
+        let (case, mut streams, _) = open(&fixture());
+        let (index, _) = streams.rgbd.as_mut().unwrap();
+        let n = index.frames.len();
+        for f in &mut index.frames[n / 2..] {
+            f.t_dev_ns += 20_000_000;
+        }
+        let e = fit_clocks(&streams, &case).unwrap_err().to_string();
+        assert!(
+            e.contains("frames.csv") && e.contains("camera clock") && e.contains("clock step"),
             "{e}"
         );
     }
@@ -1848,111 +1941,5 @@ mod tests {
             e.contains("case.toml") && e.contains("clock.reference"),
             "{e}"
         );
-    }
-}
-#[cfg(test)]
-mod mc_tmp {
-    use super::*;
-    use rand::{Rng, SeedableRng};
-    use rand_chacha::ChaCha8Rng;
-    #[test]
-    fn mc_compare() {
-        for (n, every_s, period) in [(30i64, 5i64, 2_000_000i64), (15, 2, 8_000_000)] {
-            let mut acc = [[0.0f64; 2]; 3];
-            let trials = 200;
-            for seed in 0..trials {
-                let truth = ClockModel {
-                    device_epoch_ns: 51_234_500_000_000,
-                    reference_epoch_ns: 1_772_442_840_123_456_789,
-                    skew_ppm: 17.0,
-                };
-                let mut rng = ChaCha8Rng::seed_from_u64(seed);
-                let mut edges = Vec::new();
-                for i in 0..n {
-                    let cmd = truth.reference_epoch_ns
-                        + i * every_s * NS_PER_S
-                        + rng.random_range(-50_000_000..50_000_000);
-                    let delay = rng.random_range(600_000..1_800_000);
-                    let applied = truth.to_device(cmd + delay);
-                    let k = (applied - truth.device_epoch_ns + period - 1).div_euclid(period);
-                    let row = truth.device_epoch_ns + k * period;
-                    edges.push(OutputEdge {
-                        row_ns: row,
-                        row_before_ns: row - period,
-                        command_ref_ns: cmd,
-                    });
-                }
-                let mid = truth.device_epoch_ns + n * every_s * NS_PER_S / 2;
-                let lower: Vec<_> = edges
-                    .iter()
-                    .map(|e| (e.row_ns, e.command_ref_ns + 600_000))
-                    .collect();
-                let upper: Vec<_> = edges
-                    .iter()
-                    .map(|e| (e.row_before_ns, e.command_ref_ns + 1_800_000))
-                    .collect();
-                let mids: Vec<_> = edges
-                    .iter()
-                    .map(|e| (e.row_before_ns + period / 2, e.command_ref_ns + 1_200_000))
-                    .collect();
-                let fits = [
-                    fit_feasible_set(&lower, &upper).unwrap(),
-                    fit_output_edges(&edges, 600_000, 1_800_000).unwrap(),
-                    fit_theil_sen(&mids, 5.0).unwrap(),
-                ];
-                for (k, f) in fits.iter().enumerate() {
-                    let de = (f.model.to_reference(mid) - truth.to_reference(mid)) as f64;
-                    let ds = f.model.skew_ppm - truth.skew_ppm;
-                    acc[k][0] += de * de;
-                    acc[k][1] += ds * ds;
-                }
-            }
-            for (k, name) in ["centroid", "posterior", "theil-sen"].iter().enumerate() {
-                println!(
-                    "n={n} period={period}: {name:>10}: rms offset {:.1} us, rms skew {:.3} ppm",
-                    (acc[k][0] / trials as f64).sqrt() * 1e-3,
-                    (acc[k][1] / trials as f64).sqrt()
-                );
-            }
-        }
-    }
-}
-#[cfg(test)]
-mod mc_tmp2 {
-    use super::*;
-    use rand::{Rng, SeedableRng};
-    use rand_chacha::ChaCha8Rng;
-    #[test]
-    fn mc_envelope() {
-        for (n, every_s) in [(30i64, 1i64), (70, 2)] {
-            let trials = 300;
-            let (mut e2, mut s2) = (0.0, 0.0);
-            for seed in 0..trials {
-                let truth = ClockModel {
-                    device_epoch_ns: 51_234_500_000_000,
-                    reference_epoch_ns: 1_772_442_840_123_456_789,
-                    skew_ppm: 17.0,
-                };
-                let mut rng = ChaCha8Rng::seed_from_u64(seed);
-                let pairs: Vec<_> = (0..n)
-                    .map(|i| {
-                        let t = truth.device_epoch_ns + i * every_s * NS_PER_S;
-                        let d = -(1.0 - rng.random_range(0.0..1.0f64)).ln() * 1.2e6;
-                        (t, truth.to_reference(t) + d as i64)
-                    })
-                    .collect();
-                let f = fit_lower_envelope(&pairs, 5.0).unwrap();
-                let mid = truth.device_epoch_ns + n * every_s * NS_PER_S / 2;
-                let de = (f.model.to_reference(mid) - truth.to_reference(mid)) as f64;
-                let ds = f.model.skew_ppm - truth.skew_ppm;
-                e2 += de * de;
-                s2 += ds * ds;
-            }
-            println!(
-                "env n={n} every={every_s}: rms offset {:.1} us rms skew {:.3} ppm",
-                (e2 / trials as f64).sqrt() * 1e-3,
-                (s2 / trials as f64).sqrt()
-            );
-        }
     }
 }

@@ -11,6 +11,8 @@ use super::query::{
     InterpolationLimits, Invalid, PoseSeries, interpolate_rows, latest_at, nearest_within,
 };
 use crate::error::{Error, Result};
+use crate::geom::Pose;
+use crate::ingest::case::{Bone, Plan, Registration};
 use crate::ingest::case_streams::{Case, Streams};
 use crate::ingest::console::ConsoleEvent;
 use crate::ingest::stream::PoseStream;
@@ -152,6 +154,91 @@ pub struct Timeline {
     pub phase_plane: Vec<Option<&'static str>>,
     /// Index into `Streams::console.events` of the motion command landing on this step.
     pub command: Vec<Option<u32>>,
+    /// `femur_marker_from_ee_marker` (valid where both tools are).
+    pub femur_from_ee: RelativeColumn,
+    /// `tibia_marker_from_ee_marker`.
+    pub tibia_from_ee: RelativeColumn,
+    /// `femur_marker_from_tibia_marker`.
+    pub femur_from_tibia: RelativeColumn,
+    /// The blade against the active phase's planned plane, in that bone's CT frame.
+    pub blade_plane: Vec<Option<BladePlane>>,
+}
+
+/// A relative transform per step between two tracked tools.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct RelativeColumn {
+    /// Both tools valid at the step.
+    pub valid: Vec<bool>,
+    /// Rotation `[w, x, y, z]` (NaN where invalid).
+    pub rotation_wxyz: Vec<[f64; 4]>,
+    /// Translation, mm (NaN where invalid).
+    pub translation_mm: Vec<[f64; 3]>,
+}
+
+/// The saw blade relative to a planned plane.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct BladePlane {
+    /// Plane id.
+    pub plane: &'static str,
+    /// Signed distance of the blade origin from the plane along its normal, mm (positive on
+    /// the resected side).
+    pub distance_mm: f64,
+    /// Angle between the blade normal (its z axis) and the plane normal, degrees, 0..90
+    /// (the blade may be flipped).
+    pub angle_deg: f64,
+}
+
+impl PoseColumn {
+    /// The pose at step `k`, if valid.
+    pub fn pose(&self, k: usize) -> Option<Pose> {
+        self.valid[k].then(|| pose_of(self.rotation_wxyz[k], self.translation_mm[k]))
+    }
+}
+
+fn pose_of(q: [f64; 4], t: [f64; 3]) -> Pose {
+    Pose::from_parts(
+        nalgebra::Translation3::new(t[0], t[1], t[2]),
+        nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            q[0], q[1], q[2], q[3],
+        )),
+    )
+}
+
+fn relative(a: &PoseColumn, b: &PoseColumn) -> RelativeColumn {
+    // a_from_b = (tracker_from_a)⁻¹ · tracker_from_b
+    let mut c = RelativeColumn::default();
+    for k in 0..a.valid.len() {
+        match (a.pose(k), b.pose(k)) {
+            (Some(pa), Some(pb)) => {
+                let r = pa.inverse() * pb;
+                let q = r.rotation;
+                let v = r.translation.vector;
+                c.valid.push(true);
+                c.rotation_wxyz.push([q.w, q.i, q.j, q.k]);
+                c.translation_mm.push([v.x, v.y, v.z]);
+            }
+            _ => {
+                c.valid.push(false);
+                c.rotation_wxyz.push([f64::NAN; 4]);
+                c.translation_mm.push([f64::NAN; 3]);
+            }
+        }
+    }
+    c
+}
+
+/// Blade origin distance and normal angle to `plane` for `ct_from_blade`.
+pub fn blade_against_plane(
+    ct_from_blade: &Pose,
+    plane: &crate::ingest::case::PlannedPlane,
+) -> (f64, f64) {
+    let n = nalgebra::Vector3::from(plane.normal);
+    let o = ct_from_blade.translation.vector;
+    let z = ct_from_blade.rotation * nalgebra::Vector3::z();
+    (
+        n.dot(&o) - plane.offset_mm,
+        z.dot(&n).abs().min(1.0).acos().to_degrees(),
+    )
 }
 
 fn tool_times(tool: &PoseStream, clock: &ClockModel, latency_ns: i64) -> Vec<i64> {
@@ -228,6 +315,8 @@ fn check_monotonic(name: &str, source: &std::path::Path, t: &[i64]) -> Result<()
 pub fn build_timeline(
     case: &Case,
     streams: &Streams,
+    plan: &Plan,
+    registration: &Registration,
     clocks: &AlignClocks,
     options: &AlignOptions,
 ) -> Result<Timeline> {
@@ -394,8 +483,43 @@ pub fn build_timeline(
         }
     }
     let phase_t: Vec<i64> = phase_at.iter().map(|p| p.0).collect();
-    let phase_plane = (0..grid.len)
+    let phase_plane: Vec<Option<&'static str>> = (0..grid.len)
         .map(|k| latest_at(&phase_t, grid.t(k)).and_then(|i| phase_at[i].1))
+        .collect();
+
+    // The SE(3) graph and the blade against the active plane.
+    let femur_from_ee = relative(&femur_col, &end_effector);
+    let tibia_from_ee = relative(&tibia_col, &end_effector);
+    let femur_from_tibia = relative(&femur_col, &tibia_col);
+    let rigid = |t: &crate::ingest::case::RegisteredTransform, name: &str| {
+        t.matrix.to_pose(1e-6).map_err(|why| {
+            Error::invalid(
+                case.path(&case.manifest.files.registration),
+                format!("{name}: {why}"),
+            )
+        })
+    };
+    let ee_from_blade =
+        rigid(&registration.blade_from_ee_marker, "blade_from_ee_marker")?.inverse();
+    let femur_marker_from_ct = rigid(&registration.femur_marker_from_ct, "femur_marker_from_ct")?;
+    let tibia_marker_from_ct = rigid(&registration.tibia_marker_from_ct, "tibia_marker_from_ct")?;
+    let blade_plane = (0..grid.len)
+        .map(|k| {
+            let id = phase_plane[k]?;
+            let plane = plan.planes.iter().find(|p| p.id == id)?;
+            let (bone, marker_from_ct) = match plane.bone {
+                Bone::Femur => (&femur_col, &femur_marker_from_ct),
+                Bone::Tibia => (&tibia_col, &tibia_marker_from_ct),
+            };
+            let ct_from_blade =
+                (bone.pose(k)? * marker_from_ct).inverse() * end_effector.pose(k)? * ee_from_blade;
+            let (distance_mm, angle_deg) = blade_against_plane(&ct_from_blade, plane);
+            Some(BladePlane {
+                plane: id,
+                distance_mm,
+                angle_deg,
+            })
+        })
         .collect();
 
     Ok(Timeline {
@@ -414,6 +538,10 @@ pub fn build_timeline(
         rgbd_age_ns: rgbd_age,
         phase_plane,
         command,
+        femur_from_ee,
+        tibia_from_ee,
+        femur_from_tibia,
+        blade_plane,
     })
 }
 
