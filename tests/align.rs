@@ -167,3 +167,118 @@ fn noise_free_timeline_matches_the_true_poses() {
 fn fixture_timeline_stays_within_the_tracker_noise() {
     check_case(&fixture(), 1.0, 0.5);
 }
+
+fn timeline_err(dir: &Path, clocks: AlignClocks) -> String {
+    let case = Case::open(dir).unwrap();
+    let streams = read_streams(&case).unwrap();
+    let plan = read_plan(&case.path(&case.manifest.files.plan), &Default::default()).unwrap();
+    let reg = read_registration(
+        &case.path(&case.manifest.files.registration),
+        &Default::default(),
+    )
+    .unwrap();
+    build_timeline(
+        &case,
+        &streams,
+        &plan,
+        &reg,
+        &clocks,
+        &AlignOptions::default(),
+    )
+    .unwrap_err()
+    .to_string()
+}
+
+#[test]
+fn a_stream_that_starts_after_another_ends_is_refused() {
+    let truth = synth::read_truth(&fixture()).unwrap();
+    let mut clocks = true_clocks(&truth);
+    // Put the robot an hour later on the reference clock.
+    clocks.robot.reference_epoch_ns += 3_600_000_000_000;
+    let e = timeline_err(&fixture(), clocks);
+    assert!(
+        e.contains("do not overlap") && e.contains("robot starts at"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_clock_that_jumps_backwards_is_refused_with_file_and_sample() {
+    // An RTDE log whose timestamps jump back is refused by the reader already; here the
+    // device times are fine but the fitted model would map them backwards (negative rate).
+    let truth = synth::read_truth(&fixture()).unwrap();
+    let mut clocks = true_clocks(&truth);
+    clocks.robot.skew_ppm = -2_000_000.0;
+    let e = timeline_err(&fixture(), clocks);
+    assert!(
+        e.contains("rtde.csv") && e.contains("is not after sample"),
+        "{e}"
+    );
+}
+
+fn latency_of(dir: &Path) -> (i64, arthrocut::align::latency::LatencyEstimate) {
+    use arthrocut::align::latency::{LatencyOptions, RotationSignal, estimate_latency};
+    let case = Case::open(dir).unwrap();
+    let s = read_streams(&case).unwrap();
+    let truth = synth::read_truth(dir).unwrap();
+    let ee = s.tracking.tool(&case.manifest.tools.end_effector).unwrap();
+    let ta: Vec<i64> = ee
+        .t_dev_ns
+        .iter()
+        .map(|&t| truth.tracker.clock.to_reference(t))
+        .collect();
+    let va: Vec<bool> = ee.status.iter().map(|st| st.has_pose()).collect();
+    let robot = s.robot.as_ref().unwrap();
+    let tb: Vec<i64> = robot
+        .t_dev_ns
+        .iter()
+        .map(|&t| truth.robot.clock.to_reference(t))
+        .collect();
+    let vb = vec![true; tb.len()];
+    let a = RotationSignal {
+        t_ns: &ta,
+        valid: &va,
+        rotation_wxyz: &ee.rotation_wxyz,
+    };
+    let b = RotationSignal {
+        t_ns: &tb,
+        valid: &vb,
+        rotation_wxyz: &robot.tcp_rotation_wxyz,
+    };
+    (
+        truth.tracker.latency_ns,
+        estimate_latency(&a, &b, &LatencyOptions::default()).unwrap(),
+    )
+}
+
+#[test]
+fn tracker_robot_latency_is_recovered_within_2_ms() {
+    let tmp = tempdir();
+    for seed in ["3", "11"] {
+        let case = tmp.path().join(seed);
+        let r = arthrocut(&[
+            "synth",
+            "--out",
+            case.to_str().unwrap(),
+            "--profile",
+            "small",
+            "--seed",
+            seed,
+        ]);
+        assert!(r.ok, "{}", r.stderr);
+        let (want, got) = latency_of(&case);
+        eprintln!(
+            "small seed {seed}: latency truth {:.3} ms, estimate {:.3} ms (±{:.1} ms, r = {:.4}, {:.0}° of motion)",
+            want as f64 * 1e-6,
+            got.latency_ns as f64 * 1e-6,
+            got.uncertainty_ns as f64 * 1e-6,
+            got.peak_correlation,
+            got.motion_deg
+        );
+        assert!(
+            (got.latency_ns - want).abs() <= 2_000_000,
+            "seed {seed}: {} vs {want}",
+            got.latency_ns
+        );
+    }
+}

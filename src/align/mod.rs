@@ -4,5 +4,6 @@
 //! times); the resampling onto the grid is not built yet (see the "Align" issue).
 
 pub mod clock;
+pub mod latency;
 pub mod query;
 pub mod timeline;

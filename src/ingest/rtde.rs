@@ -1906,6 +1906,128 @@ mod tests {
         }
     }
 
+    /// A random number cell: sign (none, `-`, `+`), 0–19 integer digits, optional `.` and
+    /// 0–19 fraction digits, optional exponent.
+    fn random_cell(rng: &mut u64) -> String {
+        let mut next = || {
+            *rng ^= *rng << 13;
+            *rng ^= *rng >> 7;
+            *rng ^= *rng << 17;
+            *rng
+        };
+        let mut c = String::new();
+        match next() % 4 {
+            0 => c.push('-'),
+            1 if next() % 4 == 0 => c.push('+'),
+            _ => {}
+        }
+        // Favour the common shapes but cover 0–19 digits on both sides.
+        let int_digits = if next() % 2 == 0 { 1 + next() % 2 } else { next() % 20 };
+        for _ in 0..int_digits {
+            c.push((b'0' + (next() % 10) as u8) as char);
+        }
+        if next() % 8 != 0 {
+            c.push('.');
+            let frac_digits = if next() % 2 == 0 { 6 + next() % 3 } else { next() % 20 };
+            for _ in 0..frac_digits {
+                c.push((b'0' + (next() % 10) as u8) as char);
+            }
+        }
+        if next() % 10 == 0 {
+            c.push(if next() % 2 == 0 { 'e' } else { 'E' });
+            if next() % 2 == 0 {
+                c.push('-');
+            }
+            c.push_str(&(next() % 30).to_string());
+        }
+        c
+    }
+
+    #[test]
+    fn fast_cells_match_std() {
+        let mut rng = 0x2545_F491_4F6C_DD1Du64;
+        let mut taken = 0;
+        for _ in 0..200_000 {
+            let cell = random_cell(&mut rng);
+            let want = cell.parse::<f64>().ok();
+            for tail in [" 1.0 2.0 3.0 4.0 5.0 6.0 7.0 8.0", "\r\n", "\n"] {
+                let text = format!("{cell}{tail}{}", " ".repeat(40));
+                if let Some((v, e, term)) = float_cell(text.as_bytes(), 0) {
+                    if e == cell.len() {
+                        taken += 1;
+                        let want = want.unwrap_or_else(|| panic!("{cell:?} taken but not std"));
+                        assert_eq!(v.to_bits(), want.to_bits(), "{cell:?}");
+                        assert_eq!(term, text.as_bytes()[e]);
+                    } else {
+                        // Not a whole cell: the row check rejects it (term is a digit or
+                        // part of the cell).
+                        assert!(e < cell.len(), "{cell:?}");
+                    }
+                }
+            }
+            // Timestamps and integers.
+            let text = format!("{cell} {}", " ".repeat(40));
+            if let Some((ns, e, _)) = time_cell(text.as_bytes(), 0, 9) {
+                if e == cell.len() {
+                    assert_eq!(Ok(ns), parse_time_ns(cell.as_bytes(), 9), "{cell:?}");
+                }
+            }
+            if let Some((v, e, _)) = uint_cell(text.as_bytes(), 0) {
+                if e == cell.len() {
+                    assert_eq!(Ok(v as u64), cell.parse::<u64>(), "{cell:?}");
+                }
+            }
+        }
+        assert!(taken > 50_000, "{taken}");
+    }
+
+    #[test]
+    fn random_shapes_through_the_reader_match_std() {
+        // Rows of random cells (many shapes, some CRLF, some trailing empty cells are *not*
+        // used: every cell is a number) through both paths of the reader.
+        let mut map = ColumnMap::ur_rtde();
+        map.q = Columns::Pattern("q_{i}".into());
+        map.qd = None;
+        map.tau = None;
+        map.tcp = None;
+        map.digital_out = None;
+        let mut rng = 0x9E37_79B9_7F4A_7C15u64;
+        let mut text = String::from("timestamp skip q_0 q_1 q_2 q_3 q_4 q_5 last\n");
+        let mut want = Vec::new();
+        let mut row = 0;
+        while row < 3000 {
+            let cells: Vec<String> = (0..6).map(|_| random_cell(&mut rng)).collect();
+            let vals: Vec<f64> = match cells.iter().map(|c| c.parse::<f64>()).collect() {
+                Ok(v) => v,
+                Err(_) => continue,
+            };
+            if vals.iter().any(|v| !v.is_finite()) {
+                continue;
+            }
+            let skip = random_cell(&mut rng);
+            let end = if row % 7 == 0 { "\r\n" } else { "\n" };
+            text += &format!(
+                "{}.{:06} {skip} {} {}{end}",
+                100 + row,
+                row % 1000,
+                cells.join(" "),
+                row % 3
+            );
+            want.extend(vals);
+            row += 1;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let p = write(&dir, "shapes.csv", &text);
+        let r = RtdeCsvReader::new(map);
+        for s in [r.read_sequential(&p).unwrap(), r.read_parallel(&p, 5).unwrap()] {
+            assert_eq!(s.len(), 3000);
+            let got: Vec<u64> = s.q_rad.iter().map(|v| v.to_bits()).collect();
+            let exp: Vec<u64> = want.iter().map(|v| v.to_bits()).collect();
+            assert_eq!(got, exp);
+            assert_eq!(s.t_dev_ns[1], 101_000_001_000);
+        }
+    }
+
     #[test]
     fn swar_helpers_match_scalar() {
         let mut rng = 0x9E37_79B9_7F4A_7C15u64;
