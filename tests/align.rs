@@ -282,3 +282,70 @@ fn tracker_robot_latency_is_recovered_within_2_ms() {
         );
     }
 }
+
+#[test]
+fn the_align_stage_with_fitted_clocks_matches_truth() {
+    use arthrocut::align::run::align_case;
+    let tmp = tempdir();
+    let case_dir = tmp.path().join("small");
+    let r = arthrocut(&[
+        "synth",
+        "--out",
+        case_dir.to_str().unwrap(),
+        "--profile",
+        "small",
+        "--seed",
+        "5",
+        "--noise-free",
+    ]);
+    assert!(r.ok, "{}", r.stderr);
+    let case = Case::open(&case_dir).unwrap();
+    let streams = read_streams(&case).unwrap();
+    let truth = synth::read_truth(&case_dir).unwrap();
+    let plan = read_plan(&case.path(&case.manifest.files.plan), &Default::default()).unwrap();
+    let reg = read_registration(
+        &case.path(&case.manifest.files.registration),
+        &Default::default(),
+    )
+    .unwrap();
+    let a = align_case(&case, &streams, &plan, &reg, &AlignOptions::default()).unwrap();
+    let c = &a.timeline.clocks;
+    let mid = |m: &arthrocut::time::ClockModel, t: &arthrocut::time::ClockModel, at: i64| {
+        m.to_reference(at) - t.to_reference(at)
+    };
+    let tr_mid = streams.tracking.tools[0].t_dev_ns[streams.tracking.tools[0].len() / 2];
+    let rb = streams.robot.as_ref().unwrap();
+    let rb_mid = rb.t_dev_ns[rb.len() / 2];
+    let d_tracker = mid(&c.tracker, &truth.tracker.clock, tr_mid);
+    let d_robot = mid(&c.robot, &truth.robot.clock, rb_mid);
+    let d_latency = c.tracker_latency_ns - truth.tracker.latency_ns;
+    eprintln!(
+        "fitted vs truth at mid-recording: tracker {:.3} ms, robot {:.3} ms, latency {:.3} ms; skew tracker {:.2} ppm, robot {:.2} ppm",
+        d_tracker as f64 * 1e-6,
+        d_robot as f64 * 1e-6,
+        d_latency as f64 * 1e-6,
+        c.tracker.skew_ppm - truth.tracker.clock.skew_ppm,
+        c.robot.skew_ppm - truth.robot.clock.skew_ppm
+    );
+    assert!(
+        d_tracker.abs() <= 1_000_000 && d_robot.abs() <= 1_000_000,
+        "{d_tracker} {d_robot}"
+    );
+    assert!((c.tracker.skew_ppm - truth.tracker.clock.skew_ppm).abs() <= 5.0);
+    assert!((c.robot.skew_ppm - truth.robot.clock.skew_ppm).abs() <= 5.0);
+    assert!(d_latency.abs() <= 2_000_000, "{d_latency}");
+    // What the tracker pose errs by when the measured time is off by the residual clock error.
+    let ee = &a.timeline.end_effector;
+    let spec = truth.tools.iter().find(|t| t.name == ee.name).unwrap();
+    let worst = (0..a.timeline.grid.len)
+        .filter(|&k| ee.valid[k])
+        .map(|k| {
+            let want = truth
+                .scenario
+                .tracker_from_tool(spec.role, a.timeline.grid.t(k) - truth.reference_start_ns);
+            (want.translation.vector - nalgebra::Vector3::from(ee.translation_mm[k])).norm()
+        })
+        .fold(0.0, f64::max);
+    eprintln!("end-effector with fitted clocks: worst {worst:.4} mm");
+    assert!(worst <= 0.05, "{worst}");
+}

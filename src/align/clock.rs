@@ -1070,7 +1070,7 @@ fn fit_tracker(
         }
     }
     let rate_ppm = (period_ns / nominal_ns - 1.0) * 1e6;
-    if !(rate_ppm.abs() <= 1000.0) {
+    if rate_ppm.is_nan() || rate_ppm.abs() > 1000.0 {
         return Err(Error::invalid(
             path,
             format!(

@@ -989,9 +989,9 @@ const POW10_I64: [i64; 10] = [
 #[inline(always)]
 fn load8(b: &[u8], i: usize) -> Option<u64> {
     match b.get(i..)? {
-        [a0, a1, a2, a3, a4, a5, a6, a7, ..] => Some(u64::from_le_bytes([
-            *a0, *a1, *a2, *a3, *a4, *a5, *a6, *a7,
-        ])),
+        [a0, a1, a2, a3, a4, a5, a6, a7, ..] => {
+            Some(u64::from_le_bytes([*a0, *a1, *a2, *a3, *a4, *a5, *a6, *a7]))
+        }
         _ => None,
     }
 }
@@ -1100,7 +1100,25 @@ fn uint_cell(b: &[u8], i: usize) -> Option<(u32, usize, u8)> {
 #[inline(always)]
 fn skip_cell(b: &[u8], i: usize, len: usize, splat: u64, d: u8) -> Option<usize> {
     if let Some(
-        &[a0, a1, a2, a3, a4, a5, a6, a7, c0, c1, c2, c3, c4, c5, c6, c7, ..],
+        &[
+            a0,
+            a1,
+            a2,
+            a3,
+            a4,
+            a5,
+            a6,
+            a7,
+            c0,
+            c1,
+            c2,
+            c3,
+            c4,
+            c5,
+            c6,
+            c7,
+            ..,
+        ],
     ) = b.get(i..)
     {
         let x0 = u64::from_le_bytes([a0, a1, a2, a3, a4, a5, a6, a7]) ^ splat;
@@ -1922,13 +1940,21 @@ mod tests {
             _ => {}
         }
         // Favour the common shapes but cover 0–19 digits on both sides.
-        let int_digits = if next() % 2 == 0 { 1 + next() % 2 } else { next() % 20 };
+        let int_digits = if next() % 2 == 0 {
+            1 + next() % 2
+        } else {
+            next() % 20
+        };
         for _ in 0..int_digits {
             c.push((b'0' + (next() % 10) as u8) as char);
         }
         if next() % 8 != 0 {
             c.push('.');
-            let frac_digits = if next() % 2 == 0 { 6 + next() % 3 } else { next() % 20 };
+            let frac_digits = if next() % 2 == 0 {
+                6 + next() % 3
+            } else {
+                next() % 20
+            };
             for _ in 0..frac_digits {
                 c.push((b'0' + (next() % 10) as u8) as char);
             }
@@ -2019,7 +2045,10 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let p = write(&dir, "shapes.csv", &text);
         let r = RtdeCsvReader::new(map);
-        for s in [r.read_sequential(&p).unwrap(), r.read_parallel(&p, 5).unwrap()] {
+        for s in [
+            r.read_sequential(&p).unwrap(),
+            r.read_parallel(&p, 5).unwrap(),
+        ] {
             assert_eq!(s.len(), 3000);
             let got: Vec<u64> = s.q_rad.iter().map(|v| v.to_bits()).collect();
             let exp: Vec<u64> = want.iter().map(|v| v.to_bits()).collect();
