@@ -375,6 +375,45 @@ fn bench(dir: &std::path::Path, repeat: usize) -> anyhow::Result<()> {
         })?;
         let _ = r.read(&p)?;
     }
+
+    // Align: clock fits, latency search and the grid, on streams already in memory.
+    let streams = read_streams(&case)?;
+    let plan = crate::ingest::preop::read_plan(&case.path(&m.files.plan), &Default::default())?;
+    let reg = crate::ingest::preop::read_registration(
+        &case.path(&m.files.registration),
+        &Default::default(),
+    )?;
+    let options = crate::align::timeline::AlignOptions::default();
+    let (mut best_fit, mut best_all) = (f64::INFINITY, f64::INFINITY);
+    let mut rows = 0;
+    for _ in 0..repeat.max(1) {
+        let t = Instant::now();
+        let aligned = crate::align::run::align_case(&case, &streams, &plan, &reg, &options)?;
+        best_all = best_all.min(t.elapsed().as_secs_f64());
+        let t = Instant::now();
+        let _ = crate::align::timeline::build_timeline(
+            &case,
+            &streams,
+            &plan,
+            &reg,
+            &aligned.timeline.clocks,
+            &options,
+        )?;
+        best_fit = best_fit.min(t.elapsed().as_secs_f64());
+        rows = aligned.timeline.grid.len;
+    }
+    println!(
+        "{:<28} {rows:>8} rows in {:>7.3} s = {:>7.0} rows/s (interpolation only)",
+        "align: timeline",
+        best_fit,
+        rows as f64 / best_fit
+    );
+    println!(
+        "{:<28} {rows:>8} rows in {:>7.3} s = {:>7.0} rows/s (clock fits + latency + timeline)",
+        "align: whole stage",
+        best_all,
+        rows as f64 / best_all
+    );
     Ok(())
 }
 
