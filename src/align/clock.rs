@@ -1521,7 +1521,7 @@ fn fit_camera(index: &RgbdIndex, opts: &ClockFitOptions) -> Result<ClockFit> {
     out.device_span_ns = span(&pairs);
     if wraps > 0 {
         out.notes.push(format!(
-            "hardware timestamp wrapped {wraps} times (unwrapped)"
+            "hardware timestamp wrapped {wraps} times (unwrapped): the model maps unwrapped times, so unwrap with `unwrap_wrapping` before mapping"
         ));
     }
     Ok(out)

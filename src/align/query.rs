@@ -209,10 +209,12 @@ mod tests {
         assert_eq!(bracket(&t, 40), Some((3, 3)));
     }
 
+    type Columns = (Vec<i64>, Vec<bool>, Vec<[f64; 4]>, Vec<[f64; 3]>);
+
     fn series(
         angles_deg: &[f64],
         flip_sign_of: Option<usize>,
-    ) -> (Vec<i64>, Vec<bool>, Vec<[f64; 4]>, Vec<[f64; 3]>) {
+    ) -> Columns {
         let t: Vec<i64> = (0..angles_deg.len() as i64)
             .map(|k| k * 16_666_667)
             .collect();

@@ -256,6 +256,23 @@ fn inspect(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
     let preop = crate::ingest::preop::read_preop(&case, &Default::default())?;
     let streams = read_streams(&case)?;
     let stats = streams.stats();
+    // The align stage's estimates (clock fits, latency, grid); a failure is reported, since
+    // inspect's job is to show what is wrong.
+    let aligned = crate::align::run::align_case(
+        &case,
+        &streams,
+        &preop.plan,
+        &preop.registration,
+        &Default::default(),
+    );
+    let align_json = match &aligned {
+        Ok(a) => serde_json::json!({
+            "clocks": a.provenance.clocks,
+            "latency": a.provenance.latency,
+            "grid": a.timeline.grid,
+        }),
+        Err(e) => serde_json::json!({ "error": e.to_string() }),
+    };
     let volumes: Vec<_> = std::iter::once(&preop.ct)
         .chain(preop.mr.as_ref())
         .map(|v| v.summary())
@@ -268,6 +285,7 @@ fn inspect(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
             "mr": preop.mr_status,
             "tracking_format": streams.tracking_format,
             "streams": stats,
+            "align": align_json,
         });
         println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
@@ -325,6 +343,32 @@ fn inspect(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
                 .collect::<Vec<_>>()
                 .join(", ")
         );
+    }
+    match &aligned {
+        Ok(a) => {
+            for f in &a.provenance.clocks.fits {
+                println!(
+                    "clock {:<10} {:?} from {} of {} pairs: skew {:+.2} ppm, residual rms {:.3} ms, offset ± {:.3} ms",
+                    f.stream,
+                    f.method,
+                    f.inliers,
+                    f.pairs,
+                    f.model.skew_ppm,
+                    f.residual_rms_ns * 1e-6,
+                    f.offset_uncertainty_ns * 1e-6
+                );
+            }
+            let l = &a.provenance.latency;
+            println!(
+                "tracker latency vs robot: {:.1} ms (peak correlation {:.3}, {:.0}° of motion); grid: {} steps of {} ms",
+                l.latency_ns as f64 * 1e-6,
+                l.peak_correlation,
+                l.motion_deg,
+                a.timeline.grid.len,
+                a.timeline.grid.step_ns / 1_000_000
+            );
+        }
+        Err(e) => println!("align: {e}"),
     }
     Ok(())
 }
