@@ -211,10 +211,7 @@ mod tests {
 
     type Columns = (Vec<i64>, Vec<bool>, Vec<[f64; 4]>, Vec<[f64; 3]>);
 
-    fn series(
-        angles_deg: &[f64],
-        flip_sign_of: Option<usize>,
-    ) -> Columns {
+    fn series(angles_deg: &[f64], flip_sign_of: Option<usize>) -> Columns {
         let t: Vec<i64> = (0..angles_deg.len() as i64)
             .map(|k| k * 16_666_667)
             .collect();
