@@ -244,8 +244,12 @@ fn demo(dir: PathBuf) -> anyhow::Result<()> {
         "ground_truth/",
         human_bytes(du(&case.join("ground_truth")))
     );
+    println!("\ningest + align (what `arthrocut inspect` reports):");
+    let t = Instant::now();
+    inspect(&case, false)?;
     println!(
-        "\nNext stages (align, tokenize, export) arrive with their issues; the case is at {}",
+        "ingest + align took {:.2} s. Tokenize and export arrive with their issues; the case is at {}",
+        t.elapsed().as_secs_f64(),
         case.display()
     );
     Ok(())
