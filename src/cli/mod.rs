@@ -71,6 +71,16 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Write the token registry (`schemas/token-registry.json`) and optionally the Hugging
+    /// Face `added_tokens` list for the trainer.
+    Registry {
+        /// Output registry JSON.
+        #[arg(long)]
+        out: PathBuf,
+        /// Also write the added-tokens JSON here.
+        #[arg(long)]
+        added_tokens: Option<PathBuf>,
+    },
     /// Measure reader throughput on a case (use a `bench` profile case).
     Bench {
         /// Case folder.
@@ -157,6 +167,17 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             } else {
                 print!("{summary}");
                 println!("wrote {}", out.display());
+            }
+            Ok(())
+        }
+        Command::Registry { out, added_tokens } => {
+            let doc = crate::tokenize::registry::registry_doc();
+            write_atomic(&out, (serde_json::to_string_pretty(&doc)? + "\n").as_bytes())?;
+            println!("registry v{} ({} tokens, hash {}) → {}", doc.version, doc.token_count, doc.hash, out.display());
+            if let Some(p) = added_tokens {
+                let j = crate::tokenize::registry::added_tokens_json();
+                write_atomic(&p, (serde_json::to_string_pretty(&j)? + "\n").as_bytes())?;
+                println!("added tokens → {}", p.display());
             }
             Ok(())
         }
@@ -508,4 +529,13 @@ fn human_bytes(b: u64) -> String {
         b if b >= 1 << 10 => format!("{:.1} KiB", b as f64 / 1024.0),
         b => format!("{b} B"),
     }
+}
+
+/// Writes `bytes` to `path` through a temporary file in the same folder and a rename.
+fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> anyhow::Result<()> {
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = path.with_file_name(format!(".{name}.partial-{}", std::process::id()));
+    std::fs::write(&tmp, bytes).with_context(|| tmp.display().to_string())?;
+    std::fs::rename(&tmp, path).with_context(|| path.display().to_string())?;
+    Ok(())
 }
