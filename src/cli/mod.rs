@@ -117,7 +117,17 @@ pub fn main() -> ExitCode {
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("arthrocut: error: {e:#}");
+            // The chain, without repeating a cause the message above it already ends with
+            // (the library's errors quote their I/O source).
+            let mut msg = e.to_string();
+            for cause in e.chain().skip(1) {
+                let c = cause.to_string();
+                if !msg.ends_with(&c) {
+                    msg.push_str(": ");
+                    msg.push_str(&c);
+                }
+            }
+            eprintln!("arthrocut: error: {msg}");
             ExitCode::FAILURE
         }
     }
@@ -172,8 +182,17 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Registry { out, added_tokens } => {
             let doc = crate::tokenize::registry::registry_doc();
-            write_atomic(&out, (serde_json::to_string_pretty(&doc)? + "\n").as_bytes())?;
-            println!("registry v{} ({} tokens, hash {}) → {}", doc.version, doc.token_count, doc.hash, out.display());
+            write_atomic(
+                &out,
+                (serde_json::to_string_pretty(&doc)? + "\n").as_bytes(),
+            )?;
+            println!(
+                "registry v{} ({} tokens, hash {}) → {}",
+                doc.version,
+                doc.token_count,
+                doc.hash,
+                out.display()
+            );
             if let Some(p) = added_tokens {
                 let j = crate::tokenize::registry::added_tokens_json();
                 write_atomic(&p, (serde_json::to_string_pretty(&j)? + "\n").as_bytes())?;
@@ -533,7 +552,10 @@ fn human_bytes(b: u64) -> String {
 
 /// Writes `bytes` to `path` through a temporary file in the same folder and a rename.
 fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> anyhow::Result<()> {
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let tmp = path.with_file_name(format!(".{name}.partial-{}", std::process::id()));
     std::fs::write(&tmp, bytes).with_context(|| tmp.display().to_string())?;
     std::fs::rename(&tmp, path).with_context(|| path.display().to_string())?;

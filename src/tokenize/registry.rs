@@ -55,7 +55,12 @@ impl Quantizer {
     /// The bin of `x`; an error outside `[min, max]` or for NaN.
     pub fn quantize(&self, x: f64) -> Result<u32, OutOfRange> {
         if !(x >= self.min && x <= self.max) {
-            return Err(OutOfRange { field: self.name, value: x, min: self.min, max: self.max });
+            return Err(OutOfRange {
+                field: self.name,
+                value: x,
+                min: self.min,
+                max: self.max,
+            });
         }
         let b = ((x - self.min) / self.bin_width()).floor();
         Ok((b as u32).min(self.bins - 1))
@@ -158,13 +163,34 @@ pub const QUANTIZERS: &[Quantizer] = &[
 
 /// Keyword tokens: blocks, primitives, roles, the missing-value marker and separators.
 pub const KEYWORDS: &[&str] = &[
-    "<PIT>", "</PIT>", "<TAST>", "</TAST>", "<AGT>", "</AGT>", "<SEP>", "<NA>", "<MOVE>", "<ALIGN>", "<CUT>", "<EE>",
-    "<FEMUR>", "<TIBIA>", "<BLADE>", "<ROBOT>", "<PREV>", "<LANDMARK>", "<PLANE>", "<RGBD>",
+    "<PIT>",
+    "</PIT>",
+    "<TAST>",
+    "</TAST>",
+    "<AGT>",
+    "</AGT>",
+    "<SEP>",
+    "<NA>",
+    "<MOVE>",
+    "<ALIGN>",
+    "<CUT>",
+    "<EE>",
+    "<FEMUR>",
+    "<TIBIA>",
+    "<BLADE>",
+    "<ROBOT>",
+    "<PREV>",
+    "<LANDMARK>",
+    "<PLANE>",
+    "<RGBD>",
 ];
 
 /// Plane tokens, one per planned cut (the ids of `plan.json`).
 pub fn plane_tokens() -> Vec<String> {
-    crate::ingest::case::PLANE_IDS.iter().map(|p| format!("<PLANE_{p}>")).collect()
+    crate::ingest::case::PLANE_IDS
+        .iter()
+        .map(|p| format!("<PLANE_{p}>"))
+        .collect()
 }
 
 /// The quantizer called `name`.
@@ -217,7 +243,12 @@ pub struct FieldDoc {
 pub fn registry_doc() -> RegistryDoc {
     let fields: Vec<FieldDoc> = QUANTIZERS
         .iter()
-        .map(|q| FieldDoc { quantizer: *q, bin_width: q.bin_width(), first_token: q.token(0), last_token: q.token(q.bins - 1) })
+        .map(|q| FieldDoc {
+            quantizer: *q,
+            bin_width: q.bin_width(),
+            first_token: q.token(0),
+            last_token: q.token(q.bins - 1),
+        })
         .collect();
     let mut doc = RegistryDoc {
         version: REGISTRY_VERSION,
@@ -266,10 +297,18 @@ mod tests {
                 assert_eq!(q.parse_token(&q.token(b)), Some(b), "{}", q.token(b));
             }
             assert_eq!(q.dequantize(q.bins), None);
-            for x in (0..20_000).map(|_| rng.random_range(q.min..=q.max)).chain([q.min, q.max]) {
+            for x in (0..20_000)
+                .map(|_| rng.random_range(q.min..=q.max))
+                .chain([q.min, q.max])
+            {
                 let b = q.quantize(x).unwrap();
                 let err = (q.dequantize(b).unwrap() - x).abs();
-                assert!(err <= 0.5 * w * (1.0 + 1e-12), "{} {x}: error {err} > half bin {}", q.name, w / 2.0);
+                assert!(
+                    err <= 0.5 * w * (1.0 + 1e-12),
+                    "{} {x}: error {err} > half bin {}",
+                    q.name,
+                    w / 2.0
+                );
             }
         }
     }
@@ -293,11 +332,21 @@ mod tests {
         let set: std::collections::BTreeSet<&String> = all.iter().collect();
         assert_eq!(set.len(), all.len(), "duplicate tokens");
         let pos = quantizer("position_mm").unwrap();
-        for bad in ["<POS_1024>", "<POS_512>", "<POS_0x12>", "POS_0512", "<QD_0001>", "<POS_-001>"] {
+        for bad in [
+            "<POS_1024>",
+            "<POS_512>",
+            "<POS_0x12>",
+            "POS_0512",
+            "<QD_0001>",
+            "<POS_-001>",
+        ] {
             assert_eq!(pos.parse_token(bad), None, "{bad}");
         }
         // Prefixes must not shadow each other (Q vs QD).
-        assert_eq!(quantizer("joint_rad").unwrap().parse_token("<QD_0001>"), None);
+        assert_eq!(
+            quantizer("joint_rad").unwrap().parse_token("<QD_0001>"),
+            None
+        );
     }
 
     #[test]
@@ -313,7 +362,8 @@ mod tests {
 
     #[test]
     fn the_committed_registry_file_is_current() {
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("schemas/token-registry.json");
+        let path =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("schemas/token-registry.json");
         let want = serde_json::to_string_pretty(&registry_doc()).unwrap() + "\n";
         let have = std::fs::read_to_string(&path).unwrap_or_default();
         assert!(
