@@ -502,6 +502,7 @@ fn bench(dir: &std::path::Path, repeat: usize) -> anyhow::Result<()> {
         best_all,
         rows as f64 / best_all
     );
+    println!("{}", crate::tokenize::mpr::bench_reslice());
     Ok(())
 }
 
