@@ -37,8 +37,8 @@ pub struct LatencyEstimate {
     pub latency_ns: i64,
     /// Normalised cross-correlation at the peak.
     pub peak_correlation: f64,
-    /// Half-width of the peak where the correlation stays within 1 % of its maximum, ns: a
-    /// conservative uncertainty.
+    /// Standard error of the lag from the spread of the lags found in each quarter of the
+    /// recording, ns (at least 0.5 ms).
     pub uncertainty_ns: i64,
     /// Total end-effector rotation seen in the overlap, degrees.
     pub motion_deg: f64,
@@ -104,8 +104,14 @@ fn angular_speed(s: &RotationSignal, start: i64, step: i64, len: usize) -> (Vec<
 
 /// Normalised correlation of `a[k]` with `b[k − lag]` over the samples where both exist.
 fn correlation(a: &[f64], b: &[f64], lag: isize) -> f64 {
+    correlation_in(a, b, lag, 0..a.len())
+}
+
+/// [`correlation`] over the samples `k ∈ range` of `a` only.
+fn correlation_in(a: &[f64], b: &[f64], lag: isize, range: std::ops::Range<usize>) -> f64 {
     let (mut n, mut sa, mut sb, mut saa, mut sbb, mut sab) = (0f64, 0f64, 0f64, 0f64, 0f64, 0f64);
-    for (k, &x) in a.iter().enumerate() {
+    let start = range.start;
+    for (k, &x) in a[range].iter().enumerate().map(|(k, x)| (k + start, x)) {
         let i = k as isize - lag;
         if i < 0 || i as usize >= b.len() {
             continue;
@@ -134,6 +140,24 @@ fn correlation(a: &[f64], b: &[f64], lag: isize) -> f64 {
     }
 }
 
+/// Sub-step shift (ns) of the peak at `lag` of a 1 ms curve: the vertex of the parabola
+/// through the peak and its neighbours, within ±0.5 ms.
+fn refine(curve: &[(i64, f64)], lag: i64) -> i64 {
+    let Some(i) = curve.iter().position(|p| p.0 == lag) else {
+        return 0;
+    };
+    if i == 0 || i + 1 >= curve.len() {
+        return 0;
+    }
+    let (ym, y0, yp) = (curve[i - 1].1, curve[i].1, curve[i + 1].1);
+    let denom = ym - 2.0 * y0 + yp;
+    if denom < 0.0 && denom.is_finite() {
+        ((0.5 * (ym - yp) / denom).clamp(-0.5, 0.5) * 1e6).round() as i64
+    } else {
+        0
+    }
+}
+
 /// Estimates the latency of `tracker` relative to `robot` (both in reference time, the
 /// tracker without any latency correction).
 pub fn estimate_latency(
@@ -157,7 +181,8 @@ pub fn estimate_latency(
             (4 * options.search_ns) as f64 * 1e-9
         ));
     }
-    let search = |step: i64, centre: i64, half: i64| -> Result<(Vec<(i64, f64)>, f64), String> {
+    type Searched = (Vec<(i64, f64)>, f64, Vec<f64>, Vec<f64>);
+    let search = |step: i64, centre: i64, half: i64| -> Result<Searched, String> {
         let len = ((end - start) / step) as usize;
         let (a, motion) = angular_speed(tracker, start, step, len);
         let (b, _) = angular_speed(robot, start, step, len);
@@ -165,9 +190,9 @@ pub fn estimate_latency(
         let curve: Vec<(i64, f64)> = lags
             .map(|l| (l * step, correlation(&a, &b, l as isize)))
             .collect();
-        Ok((curve, motion))
+        Ok((curve, motion, a, b))
     };
-    let (coarse, motion_deg) = search(10_000_000, 0, options.search_ns)?;
+    let (coarse, motion_deg, _, _) = search(10_000_000, 0, options.search_ns)?;
     if motion_deg < options.min_motion_deg {
         return Err(format!(
             "too little motion to estimate the latency: the end-effector turns {motion_deg:.1}° in total (at least {}° needed)",
@@ -181,7 +206,7 @@ pub fn estimate_latency(
             .max_by(|x, y| x.1.total_cmp(&y.1))
     };
     let (coarse_lag, _) = best(&coarse).ok_or("no overlap at any lag")?;
-    let (fine, _) = search(1_000_000, coarse_lag, 15_000_000)?;
+    let (fine, _, a, b) = search(1_000_000, coarse_lag, 15_000_000)?;
     let (mut lag, peak) = best(&fine).ok_or("no overlap at any fine lag")?;
     if peak < options.min_correlation {
         return Err(format!(
@@ -189,28 +214,37 @@ pub fn estimate_latency(
             options.min_correlation
         ));
     }
-    // Parabola through the peak and its neighbours: sub-millisecond lag.
-    if let Some(i) = fine.iter().position(|p| p.0 == lag)
-        && i > 0
-        && i + 1 < fine.len()
-    {
-        let (ym, y0, yp) = (fine[i - 1].1, fine[i].1, fine[i + 1].1);
-        let denom = ym - 2.0 * y0 + yp;
-        if denom < 0.0 {
-            let shift = 0.5 * (ym - yp) / denom;
-            lag += (shift.clamp(-0.5, 0.5) * 1e6).round() as i64;
+    lag += refine(&fine, lag);
+    // Uncertainty: the spread of the lag found in each quarter of the recording (σ of the
+    // mean of four independent estimates), at least 0.5 ms.
+    let quarter = a.len() / 4;
+    let mut lags = Vec::new();
+    for q in 0..4 {
+        let range = q * quarter..(q + 1) * quarter;
+        let curve: Vec<(i64, f64)> = fine
+            .iter()
+            .map(|&(l, _)| {
+                (
+                    l,
+                    correlation_in(&a, &b, (l / 1_000_000) as isize, range.clone()),
+                )
+            })
+            .collect();
+        if let Some((l, _)) = best(&curve) {
+            lags.push((l + refine(&curve, l)) as f64);
         }
     }
-    let width = fine
-        .iter()
-        .filter(|p| p.1 >= peak - 0.01 * peak.abs())
-        .map(|p| (p.0 - lag).abs())
-        .max()
-        .unwrap_or(0);
+    let uncertainty_ns = if lags.len() >= 2 {
+        let m = lags.iter().sum::<f64>() / lags.len() as f64;
+        let var = lags.iter().map(|l| (l - m).powi(2)).sum::<f64>() / (lags.len() - 1) as f64;
+        ((var / lags.len() as f64).sqrt().round() as i64).max(500_000)
+    } else {
+        options.search_ns
+    };
     Ok(LatencyEstimate {
         latency_ns: lag,
         peak_correlation: peak,
-        uncertainty_ns: width.max(500_000),
+        uncertainty_ns,
         motion_deg,
         coarse_curve: coarse,
     })
