@@ -275,7 +275,11 @@ fn tracker_robot_latency_is_recovered_within_2_ms() {
             got.peak_correlation,
             got.motion_deg
         );
-        assert!(got.uncertainty_ns <= 3_000_000, "seed {seed}: uncertainty {}", got.uncertainty_ns);
+        assert!(
+            got.uncertainty_ns <= 3_000_000,
+            "seed {seed}: uncertainty {}",
+            got.uncertainty_ns
+        );
         assert!(
             (got.latency_ns - want).abs() <= 2_000_000,
             "seed {seed}: {} vs {want}",
