@@ -147,18 +147,7 @@ fn noise_free_timeline_matches_the_true_poses() {
     // profile compresses the surgery into 30 s (accelerations near 2 m/s²), so it gets a
     // bound that says so.
     let tmp = tempdir();
-    let case = tmp.path().join("small");
-    let r = arthrocut(&[
-        "synth",
-        "--out",
-        case.to_str().unwrap(),
-        "--profile",
-        "small",
-        "--seed",
-        "3",
-        "--noise-free",
-    ]);
-    assert!(r.ok, "{}", r.stderr);
+    let case = synth_case(tmp.path(), "small", "small", "3", true);
     check_case(&case, 0.05, 0.02);
     check_case(noise_free_case(), 0.1, 0.03);
 }
@@ -255,17 +244,7 @@ fn latency_of(dir: &Path) -> (i64, arthrocut::align::latency::LatencyEstimate) {
 fn tracker_robot_latency_is_recovered_within_2_ms() {
     let tmp = tempdir();
     for seed in ["3", "11"] {
-        let case = tmp.path().join(seed);
-        let r = arthrocut(&[
-            "synth",
-            "--out",
-            case.to_str().unwrap(),
-            "--profile",
-            "small",
-            "--seed",
-            seed,
-        ]);
-        assert!(r.ok, "{}", r.stderr);
+        let case = synth_case(tmp.path(), seed, "small", seed, false);
         let (want, got) = latency_of(&case);
         eprintln!(
             "small seed {seed}: latency truth {:.3} ms, estimate {:.3} ms (±{:.1} ms, r = {:.4}, {:.0}° of motion)",
@@ -292,18 +271,7 @@ fn tracker_robot_latency_is_recovered_within_2_ms() {
 fn the_align_stage_with_fitted_clocks_matches_truth() {
     use arthrocut::align::run::align_case;
     let tmp = tempdir();
-    let case_dir = tmp.path().join("small");
-    let r = arthrocut(&[
-        "synth",
-        "--out",
-        case_dir.to_str().unwrap(),
-        "--profile",
-        "small",
-        "--seed",
-        "5",
-        "--noise-free",
-    ]);
-    assert!(r.ok, "{}", r.stderr);
+    let case_dir = synth_case(tmp.path(), "small", "small", "5", true);
     let case = Case::open(&case_dir).unwrap();
     let streams = read_streams(&case).unwrap();
     let truth = synth::read_truth(&case_dir).unwrap();

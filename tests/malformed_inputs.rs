@@ -270,19 +270,6 @@ fn write_mcap_with_unknown_schema(path: &Path) {
     w.finish().unwrap();
 }
 
-fn copy_dir(from: &Path, to: &Path) {
-    fs::create_dir_all(to).unwrap();
-    for e in fs::read_dir(from).unwrap() {
-        let e = e.unwrap();
-        let dst = to.join(e.file_name());
-        if e.file_type().unwrap().is_dir() {
-            copy_dir(&e.path(), &dst);
-        } else {
-            fs::copy(e.path(), dst).unwrap();
-        }
-    }
-}
-
 #[test]
 fn every_malformed_input_fails_cleanly_with_file_and_record() {
     let tmp = tempdir();

@@ -38,17 +38,7 @@ fn independent_readers_accept_the_fixture() {
 #[test]
 fn independent_readers_accept_a_small_case() {
     let dir = tempdir();
-    let case = dir.path().join("small");
-    let r = arthrocut(&[
-        "synth",
-        "--out",
-        case.to_str().unwrap(),
-        "--profile",
-        "small",
-        "--seed",
-        "3",
-    ]);
-    assert!(r.ok, "{}", r.stderr);
+    let case = synth_case(dir.path(), "small", "small", "3", false);
     check(&case);
 }
 

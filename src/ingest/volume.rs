@@ -136,9 +136,9 @@ impl Volume {
             &name[..name.len() - ext.len()],
             std::process::id()
         ));
-        let data = crate::synth::nifti_write::NiftiData::F32(&self.voxels);
+        let data = crate::export::nifti_write::NiftiData::F32(&self.voxels);
         let written =
-            crate::synth::nifti_write::write_nifti(&tmp, &self.geometry, data, "arthrocut volume");
+            crate::export::nifti_write::write_nifti(&tmp, &self.geometry, data, "arthrocut volume");
         if let Err(e) = written {
             let _ = std::fs::remove_file(&tmp);
             return Err(e);

@@ -10,7 +10,8 @@ pub mod dicom_write;
 pub mod imaging;
 pub mod kinematics;
 pub mod mcap_write;
-pub mod nifti_write;
+/// The NIfTI-1 writer lives with the exporters; the generator uses it too.
+pub use crate::export::nifti_write;
 pub mod rgbd;
 pub mod robot;
 pub mod scenario;

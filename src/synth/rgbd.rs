@@ -19,39 +19,9 @@ use crate::error::{Error, IoContext, Result};
 use crate::geom::Pose;
 use crate::time::ClockModel;
 
-/// `intrinsics.json`: RealSense-style stream intrinsics, depth aligned to colour.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Intrinsics {
-    /// Image width, px.
-    pub width: u32,
-    /// Image height, px.
-    pub height: u32,
-    /// Principal point x, px.
-    pub ppx: f64,
-    /// Principal point y, px.
-    pub ppy: f64,
-    /// Focal length x, px.
-    pub fx: f64,
-    /// Focal length y, px.
-    pub fy: f64,
-    /// Distortion model.
-    pub model: String,
-    /// Brown–Conrady k1, k2, p1, p2, k3.
-    pub coeffs: [f64; 5],
-}
-
-/// `intrinsics.json` as a whole.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct RgbdCalibration {
-    /// Colour stream (depth is aligned to it).
-    pub color: Intrinsics,
-    /// Depth stream.
-    pub depth: Intrinsics,
-    /// Metres per depth unit.
-    pub depth_scale: f64,
-    /// Camera model string.
-    pub device: String,
-}
+/// The camera calibration the generator writes: the contract's own types, so that the
+/// written `intrinsics.json` is exactly what `ingest::rgbd` reads.
+pub use crate::ingest::rgbd::{Intrinsics, RgbdCalibration};
 
 /// Camera clock and sampling truth.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -215,3 +215,37 @@ pub fn python() -> PathBuf {
     );
     venv
 }
+
+/// Generates a synthetic case at `dir/name` through the CLI and returns its path.
+pub fn synth_case(dir: &Path, name: &str, profile: &str, seed: &str, noise_free: bool) -> PathBuf {
+    let case = dir.join(name);
+    let mut args = vec![
+        "synth",
+        "--out",
+        case.to_str().unwrap(),
+        "--profile",
+        profile,
+        "--seed",
+        seed,
+    ];
+    if noise_free {
+        args.push("--noise-free");
+    }
+    let r = arthrocut(&args);
+    assert!(r.ok, "synth failed: {}", r.stderr);
+    case
+}
+
+/// Copies the folder tree `from` to `to`.
+pub fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let dst = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &dst);
+        } else {
+            std::fs::copy(e.path(), dst).unwrap();
+        }
+    }
+}
