@@ -1,5 +1,9 @@
-//! Tokenize: turns a case and its timeline into PIT, TAST and AGT token rows through a
-//! versioned registry. Not built yet: see the "Tokenize" issue.
+//! The tokenize stage: the token registry, oblique reslicing for the key views, and the PIT,
+//! TAST and AGT blocks with their safety masks.
 
+pub mod agt;
 pub mod mpr;
 pub mod registry;
+pub mod safety;
+pub mod tast;
+pub mod text;

@@ -11,7 +11,7 @@
 use serde::Serialize;
 
 /// Registry format version; bump when any field, range, bin count or keyword changes.
-pub const REGISTRY_VERSION: u32 = 1;
+pub const REGISTRY_VERSION: u32 = 2;
 
 /// One quantized field.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -72,7 +72,7 @@ impl Quantizer {
     }
 
     /// Digits of a bin index in its token.
-    fn digits(&self) -> usize {
+    pub(crate) fn digits(&self) -> usize {
         (self.bins - 1).max(1).to_string().len()
     }
 
@@ -159,6 +159,33 @@ pub const QUANTIZERS: &[Quantizer] = &[
         max: 160.0,
         bins: 256,
     },
+    Quantizer {
+        name: "unit_component",
+        prefix: "U",
+        unit: "1",
+        meaning: "a component of a unit vector (plane normals, principal axes, the two rotation-matrix columns of a 6D rotation)",
+        min: -1.0,
+        max: 1.0,
+        bins: 2048,
+    },
+    Quantizer {
+        name: "camera_range_mm",
+        prefix: "RNG",
+        unit: "mm",
+        meaning: "RGB-D depth summary: distance from the camera along its optical axis",
+        min: 0.0,
+        max: 2560.0,
+        bins: 256,
+    },
+    Quantizer {
+        name: "volume_ml",
+        prefix: "VOL",
+        unit: "ml",
+        meaning: "segmented bone volume inside the PIT region of interest",
+        min: 0.0,
+        max: 1024.0,
+        bins: 256,
+    },
 ];
 
 /// Keyword tokens: blocks, primitives, roles, the missing-value marker and separators.
@@ -183,7 +210,32 @@ pub const KEYWORDS: &[&str] = &[
     "<LANDMARK>",
     "<PLANE>",
     "<RGBD>",
+    "<JOINT>",
+    "<OOR>",
+    "<AXES>",
+    "<EXTENT>",
+    "<DESC>",
 ];
+
+/// Landmarks the PIT block names, in block order (`docs/case-format.md` §plan); a plan's other
+/// landmarks are counted in QA, not tokenized.
+pub const LANDMARK_IDS: [&str; 10] = [
+    "knee_centre",
+    "femur_medial_epicondyle",
+    "femur_lateral_epicondyle",
+    "femur_medial_posterior_condyle",
+    "femur_lateral_posterior_condyle",
+    "femur_distal_point",
+    "femur_mechanical_axis_proximal",
+    "tibial_plateau_centre",
+    "tibial_tubercle",
+    "tibia_mechanical_axis_distal",
+];
+
+/// Landmark tokens, one per [`LANDMARK_IDS`] entry (`<LM_knee_centre>`).
+pub fn landmark_tokens() -> Vec<String> {
+    LANDMARK_IDS.iter().map(|l| format!("<LM_{l}>")).collect()
+}
 
 /// Plane tokens, one per planned cut (the ids of `plan.json`).
 pub fn plane_tokens() -> Vec<String> {
@@ -202,6 +254,7 @@ pub fn quantizer(name: &str) -> Option<&'static Quantizer> {
 pub fn all_tokens() -> Vec<String> {
     let mut t: Vec<String> = KEYWORDS.iter().map(|s| s.to_string()).collect();
     t.extend(plane_tokens());
+    t.extend(landmark_tokens());
     for q in QUANTIZERS {
         t.extend((0..q.bins).map(|b| q.token(b)));
     }
@@ -219,6 +272,8 @@ pub struct RegistryDoc {
     pub keywords: Vec<String>,
     /// Plane tokens.
     pub planes: Vec<String>,
+    /// Landmark tokens.
+    pub landmarks: Vec<String>,
     /// Quantized fields with their bin width and first/last token.
     pub fields: Vec<FieldDoc>,
     /// Number of added tokens in all.
@@ -255,6 +310,7 @@ pub fn registry_doc() -> RegistryDoc {
         hash: String::new(),
         keywords: KEYWORDS.iter().map(|s| s.to_string()).collect(),
         planes: plane_tokens(),
+        landmarks: landmark_tokens(),
         fields,
         token_count: all_tokens().len(),
     };

@@ -1,0 +1,208 @@
+//! The tokenize stage end to end: the aligned case → the PIT block, one TAST block per grid
+//! step, and one AGT row per issued action with its safety mask.
+
+use serde::Serialize;
+
+use crate::align::run::Aligned;
+use crate::error::Result;
+use crate::ingest::case_streams::{Case, Streams};
+use crate::ingest::console::ConsoleEvent;
+use crate::ingest::preop::Preop;
+
+use super::agt::Action;
+use super::pit::{PitBlock, PitOptions, pit_block};
+use super::registry::OutOfRange;
+use super::safety::{Admissible, SafetyLimits, SafetyState, admissible};
+use super::tast::{DepthSummary, TastBlocks, TastFrames, TastOptions, depth_summaries, tast_blocks};
+use super::text::{KneeAnchor, OutOfRangeCounts};
+
+/// How a case is tokenized.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct TokenizeOptions {
+    /// PIT imaging options.
+    pub pit: PitOptions,
+    /// TAST options.
+    pub tast: TastOptions,
+    /// Safety-mask tolerances.
+    pub safety: SafetyLimits,
+}
+
+/// One issued motion command as an AGT target.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ActionRow {
+    /// Grid step the command is placed on.
+    pub step: usize,
+    /// Console time of the command, reference clock ns.
+    pub t_ns: i64,
+    /// Console log line.
+    pub console_line: u64,
+    /// The binned action (`None` when a parameter is outside the registry).
+    pub action: Option<Action>,
+    /// The action's token text (empty when `action` is `None`).
+    pub text: String,
+    /// The value that did not fit, if any.
+    pub out_of_range: Option<OutOfRange>,
+    /// Largest |dequantized − commanded| over the action's parameters, mm.
+    pub quantization_error_mm: f64,
+    /// Safety state before the action.
+    pub state: SafetyState,
+    /// What the safety mask admits at this step.
+    pub admissible: Admissible,
+    /// The rule the action breaks, if any (a flagged ground truth, reported in QA).
+    pub violation: Option<String>,
+}
+
+/// Counts the QA stage reports.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct TokenQa {
+    /// Values written `<OOR>` in PIT and TAST, and actions that did not fit.
+    pub out_of_range: OutOfRangeCounts,
+    /// TAST groups written `<NA>`, by group.
+    pub missing: std::collections::BTreeMap<&'static str, u64>,
+    /// Motion commands outside the grid (not placed).
+    pub commands_outside_grid: usize,
+    /// Actions the safety mask does not admit.
+    pub safety_violations: usize,
+    /// Tokens of the PIT block.
+    pub pit_tokens: usize,
+    /// Mean tokens of a TAST block.
+    pub tast_tokens_mean: f64,
+}
+
+/// A tokenized case.
+#[derive(Debug, Clone)]
+pub struct CaseTokens {
+    /// The anchor of every position.
+    pub anchor: KneeAnchor,
+    /// The preoperative block with its images.
+    pub pit: PitBlock,
+    /// One TAST block per grid step.
+    pub tast: TastBlocks,
+    /// The issued actions.
+    pub actions: Vec<ActionRow>,
+    /// RGB-D depth summaries per frame of the index.
+    pub depth: Vec<DepthSummary>,
+    /// QA counts.
+    pub qa: TokenQa,
+}
+
+/// Tokenizes an aligned case.
+pub fn tokenize_case(
+    case: &Case,
+    streams: &Streams,
+    preop: &Preop,
+    aligned: &Aligned,
+    options: &TokenizeOptions,
+) -> Result<CaseTokens> {
+    let timeline = &aligned.timeline;
+    let plan = &preop.plan;
+    let anchor = KneeAnchor::from_plan(plan, &case.path(&case.manifest.files.plan))?;
+    let frames = TastFrames::new(
+        &preop.registration,
+        &case.path(&case.manifest.files.registration),
+        anchor,
+    )?;
+    let (pit, depth) = rayon::join(
+        || pit_block(preop, &anchor, &options.pit),
+        || -> Result<Vec<DepthSummary>> {
+            match &streams.rgbd {
+                Some((index, report)) => depth_summaries(index, report.calibration.depth_scale),
+                None => Ok(Vec::new()),
+            }
+        },
+    );
+    let (pit, depth) = (pit?, depth?);
+
+    let mut qa = TokenQa::default();
+    let events = &streams.console.events;
+    let placed: usize = timeline.command.iter().flatten().count();
+    qa.commands_outside_grid = streams.console.commands().count() - placed;
+    let mut actions = Vec::new();
+    let mut state = SafetyState::Free;
+    for (step, idx) in timeline
+        .command
+        .iter()
+        .enumerate()
+        .filter_map(|(k, c)| c.map(|i| (k, i)))
+    {
+        let e = &events[idx as usize];
+        let ConsoleEvent::Command(cmd) = &e.event else {
+            continue;
+        };
+        let adm = admissible(
+            state,
+            timeline.phase_plane[step],
+            timeline.blade_plane[step].as_ref(),
+            plan,
+            &options.safety,
+        );
+        let (action, text, oor, err) = match Action::from_command(cmd, &anchor) {
+            Ok(a) => {
+                let d = a.decode(Some(&anchor));
+                let mut err: f64 = 0.0;
+                if let Some(t) = d.target_ct_mm {
+                    for (x, y) in t.iter().zip(cmd.target_mm()) {
+                        err = err.max((x - y).abs());
+                    }
+                }
+                if let (Some(dd), crate::ingest::console::Command::Cut { depth_mm, .. }) =
+                    (d.depth_mm, cmd)
+                {
+                    err = err.max((dd - depth_mm).abs());
+                }
+                (Some(a), a.text(), None, err)
+            }
+            Err(e) => {
+                qa.out_of_range.record(&e);
+                (None, String::new(), Some(e), f64::NAN)
+            }
+        };
+        let violation = action.and_then(|a| adm.check(&a).err()).map(|v| v.0);
+        qa.safety_violations += violation.is_some() as usize;
+        let before = state;
+        if let Some(a) = &action {
+            state = state.after(a);
+        }
+        actions.push(ActionRow {
+            step,
+            t_ns: e.t_ns,
+            console_line: e.line,
+            action,
+            text,
+            out_of_range: oor,
+            quantization_error_mm: err,
+            state: before,
+            admissible: adm,
+            violation,
+        });
+    }
+    let issued: Vec<(usize, Action)> = actions
+        .iter()
+        .filter_map(|r| r.action.map(|a| (r.step, a)))
+        .collect();
+    let tast = tast_blocks(
+        timeline,
+        &frames,
+        plan,
+        &issued,
+        Some(&depth),
+        &options.tast,
+    );
+    qa.out_of_range.merge(&pit.out_of_range);
+    qa.out_of_range.merge(&tast.out_of_range);
+    qa.missing = tast.missing.clone();
+    qa.pit_tokens = pit.tokens;
+    qa.tast_tokens_mean = if tast.tokens.is_empty() {
+        0.0
+    } else {
+        tast.tokens.iter().map(|&n| f64::from(n)).sum::<f64>() / tast.tokens.len() as f64
+    };
+    Ok(CaseTokens {
+        anchor,
+        pit,
+        tast,
+        actions,
+        depth,
+        qa,
+    })
+}
