@@ -3,3 +3,5 @@
 
 pub mod mpr;
 pub mod registry;
+pub mod segment;
+pub mod views;

@@ -1,0 +1,788 @@
+//! Bone segmentation of the preoperative CT for the PIT block: a HU threshold, per-slice
+//! filling of enclosed cavities (the fatty marrow of the shafts), 6-connected components,
+//! and femur/tibia identified by the plan's landmarks, with shape descriptors per bone.
+//!
+//! Rules, in order:
+//! 1. Foreground is `HU ≥ threshold_hu` (NaN is background). With `fill_holes`, background
+//!    pixels of a slice (third index axis) that are not 4-connected to that slice's border are
+//!    foreground too, so a cortical ring with marrow inside segments as solid bone.
+//! 2. Components are 6-connected, numbered in scan order (deterministic).
+//! 3. Each landmark (except the reference point `knee_centre`, which lies in the joint space)
+//!    votes for the component at its voxel, or the nearest foreground voxel within
+//!    `landmark_search_mm`. A bone takes the component with most votes (ties: larger, then
+//!    earlier). A bone with no vote is refused.
+//! 4. When both bones take the same component (the threshold bridges the joint), it is split
+//!    by the plane through the midpoint of `knee_centre` and `tibial_plateau_centre`,
+//!    perpendicular to the axis from the mean tibia landmark to the mean femur landmark: the
+//!    femur side is labelled femur, the other tibia; each side is re-labelled into components
+//!    and the bone keeps the side component its landmarks vote for.
+//! 5. Every other component of at least `min_component_voxels` counts in `other_components`.
+
+use std::collections::BTreeMap;
+
+use nalgebra::{Matrix3, Point3, SymmetricEigen, Vector3};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::geom::VolumeGeometry;
+use crate::ingest::case::{Bone, Plan};
+use crate::ingest::volume::Volume;
+
+/// Label of background voxels.
+pub const LABEL_BACKGROUND: u8 = 0;
+/// Label of femur voxels.
+pub const LABEL_FEMUR: u8 = 1;
+/// Label of tibia voxels.
+pub const LABEL_TIBIA: u8 = 2;
+
+/// The reference landmark every position is given relative to.
+pub const REFERENCE_LANDMARK: &str = "knee_centre";
+/// The tibial landmark that, with the reference, places the split plane.
+pub const PLATEAU_LANDMARK: &str = "tibial_plateau_centre";
+
+/// How the CT is segmented; every limit is configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SegmentOptions {
+    /// Bone threshold, HU (default 200: above muscle and cartilage, below cancellous bone).
+    pub threshold_hu: f32,
+    /// Fill cavities enclosed within a slice (default true: shaft marrow is below threshold).
+    pub fill_holes: bool,
+    /// How far from a landmark the nearest bone voxel is looked for, mm (default 3).
+    pub landmark_search_mm: f64,
+    /// Smallest component counted in `other_components`, voxels (default 27).
+    pub min_component_voxels: usize,
+    /// Largest CT accepted, voxels (default 2²⁸), bounding the label memory.
+    pub max_voxels: usize,
+}
+
+impl Default for SegmentOptions {
+    fn default() -> Self {
+        SegmentOptions {
+            threshold_hu: 200.0,
+            fill_holes: true,
+            landmark_search_mm: 3.0,
+            min_component_voxels: 27,
+            max_voxels: 1 << 28,
+        }
+    }
+}
+
+/// Size, position and shape of one segmented bone, for the PIT descriptor tokens.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BoneDescriptor {
+    /// Voxels labelled with this bone.
+    pub voxels: usize,
+    /// Volume, millilitres.
+    pub volume_ml: f64,
+    /// Centroid of the voxel centres relative to `knee_centre`, CT LPS mm.
+    pub centroid_mm: [f64; 3],
+    /// Unit eigenvectors of the voxel-position covariance, largest variance first; the
+    /// largest-magnitude component of the first two is positive, the third is their cross
+    /// product (right-handed).
+    pub principal_axes: [[f64; 3]; 3],
+    /// Standard deviation of the voxel positions along each principal axis, mm.
+    pub axis_sd_mm: [f64; 3],
+    /// `[min, max]` of the voxel centres' projections on each principal axis, relative to
+    /// the centroid, mm.
+    pub extents_mm: [[f64; 2]; 3],
+}
+
+/// The labelled CT: femur and tibia with their descriptors.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BoneSegmentation {
+    /// CT grid size `[i, j, k]`.
+    pub dims: [usize; 3],
+    /// One label per CT voxel, i fastest: 0 background, 1 femur, 2 tibia.
+    pub labels: Vec<u8>,
+    /// Threshold used, HU.
+    pub threshold_hu: f32,
+    /// True when one component held both bones and was split by the joint plane.
+    pub split_at_joint: bool,
+    /// The femur.
+    pub femur: BoneDescriptor,
+    /// The tibia.
+    pub tibia: BoneDescriptor,
+    /// Components (of at least `min_component_voxels`) that are neither bone, e.g. patella.
+    pub other_components: usize,
+}
+
+/// Connected components of a mask: `0` background, `1..=sizes.len()` component ids.
+struct Components {
+    ids: Vec<u32>,
+    /// Voxels of component `id` at `sizes[id - 1]`.
+    sizes: Vec<usize>,
+}
+
+/// 6-connected components of `mask` over `dims`, numbered in scan order (iterative fill).
+fn components(mask: &[bool], dims: [usize; 3]) -> Components {
+    let [nx, ny, nz] = dims;
+    let (sy, sz) = (nx, nx * ny);
+    let mut ids = vec![0u32; mask.len()];
+    let mut sizes = Vec::new();
+    let mut stack = Vec::new();
+    for start in 0..mask.len() {
+        if !mask[start] || ids[start] != 0 {
+            continue;
+        }
+        let id = sizes.len() as u32 + 1;
+        ids[start] = id;
+        stack.push(start);
+        let mut size = 0usize;
+        while let Some(l) = stack.pop() {
+            size += 1;
+            let (i, j, k) = (l % nx, (l / sy) % ny, l / sz);
+            let mut visit = |n: usize| {
+                if mask[n] && ids[n] == 0 {
+                    ids[n] = id;
+                    stack.push(n);
+                }
+            };
+            if i > 0 {
+                visit(l - 1);
+            }
+            if i + 1 < nx {
+                visit(l + 1);
+            }
+            if j > 0 {
+                visit(l - sy);
+            }
+            if j + 1 < ny {
+                visit(l + sy);
+            }
+            if k > 0 {
+                visit(l - sz);
+            }
+            if k + 1 < nz {
+                visit(l + sz);
+            }
+        }
+        sizes.push(size);
+    }
+    Components { ids, sizes }
+}
+
+/// Sets background pixels of each `k` slice that are not 4-connected to its border.
+fn fill_slice_holes(mask: &mut [bool], dims: [usize; 3]) {
+    let [nx, ny, _] = dims;
+    mask.par_chunks_mut(nx * ny).for_each(|slice| {
+        let mut outside = vec![false; nx * ny];
+        let mut stack = Vec::new();
+        for j in 0..ny {
+            for i in 0..nx {
+                if (i == 0 || j == 0 || i + 1 == nx || j + 1 == ny) && !slice[i + nx * j] {
+                    outside[i + nx * j] = true;
+                    stack.push(i + nx * j);
+                }
+            }
+        }
+        while let Some(l) = stack.pop() {
+            let (i, j) = (l % nx, l / nx);
+            let mut visit = |n: usize| {
+                if !slice[n] && !outside[n] {
+                    outside[n] = true;
+                    stack.push(n);
+                }
+            };
+            if i > 0 {
+                visit(l - 1);
+            }
+            if i + 1 < nx {
+                visit(l + 1);
+            }
+            if j > 0 {
+                visit(l - nx);
+            }
+            if j + 1 < ny {
+                visit(l + nx);
+            }
+        }
+        for (m, o) in slice.iter_mut().zip(&outside) {
+            *m = *m || !*o;
+        }
+    });
+}
+
+/// The reference point `knee_centre` of the plan, CT LPS mm.
+pub fn knee_centre(plan: &Plan) -> Result<Vector3<f64>> {
+    let l = plan.landmarks.get(REFERENCE_LANDMARK).ok_or_else(|| {
+        Error::Config(format!(
+            "plan has no {REFERENCE_LANDMARK} landmark (the PIT reference point)"
+        ))
+    })?;
+    let p = Vector3::from(l.position_mm);
+    if p.iter().all(|v| v.is_finite()) {
+        Ok(p)
+    } else {
+        Err(Error::Config(format!(
+            "plan landmark {REFERENCE_LANDMARK} is not finite: {:?}",
+            l.position_mm
+        )))
+    }
+}
+
+/// Finds component ids near landmarks and votes; geometry helpers for one CT grid.
+struct Locator<'a> {
+    geometry: &'a VolumeGeometry,
+    index_from_lps: nalgebra::Matrix4<f64>,
+    search_mm: f64,
+}
+
+impl<'a> Locator<'a> {
+    fn new(geometry: &'a VolumeGeometry, search_mm: f64) -> Result<Self> {
+        let index_from_lps = geometry
+            .lps_from_index
+            .try_inverse()
+            .filter(|m| m.iter().all(|v| v.is_finite()))
+            .ok_or_else(|| Error::Config("CT index → LPS affine is not invertible".into()))?;
+        Ok(Locator {
+            geometry,
+            index_from_lps,
+            search_mm,
+        })
+    }
+
+    /// Component id at `p` or at the nearest labelled voxel within the search radius (ties:
+    /// lower linear index); `None` when there is none.
+    fn component_near(&self, ids: &[u32], p: &Vector3<f64>) -> Option<u32> {
+        let dims = self.geometry.dims;
+        let c = self.index_from_lps.transform_point(&Point3::from(*p));
+        let spacing = self.geometry.spacing_mm();
+        let mut best: Option<(f64, usize)> = None;
+        let mut lo = [0usize; 3];
+        let mut hi = [0usize; 3];
+        for a in 0..3 {
+            let r = (self.search_mm / spacing[a]).ceil().max(0.0);
+            let l = (c[a] - r).floor().max(0.0);
+            let h = (c[a] + r).ceil().min(dims[a] as f64 - 1.0);
+            if !(l <= h) {
+                return None;
+            }
+            lo[a] = l as usize;
+            hi[a] = h as usize;
+        }
+        // The voxel holding the landmark counts whatever the radius.
+        let own_voxel = [0, 1, 2].map(|a| c[a].round().clamp(0.0, dims[a] as f64 - 1.0) as usize);
+        for k in lo[2]..=hi[2] {
+            for j in lo[1]..=hi[1] {
+                for i in lo[0]..=hi[0] {
+                    let l = self.geometry.linear(i, j, k);
+                    if ids[l] == 0 {
+                        continue;
+                    }
+                    let q = self.geometry.index_to_lps([i as f64, j as f64, k as f64]);
+                    let d = (q.coords - p).norm();
+                    let own = [i, j, k] == own_voxel;
+                    if (d <= self.search_mm || own)
+                        && best.is_none_or(|(bd, bl)| d < bd || (d == bd && l < bl))
+                    {
+                        best = Some((d, l));
+                    }
+                }
+            }
+        }
+        best.map(|(_, l)| ids[l])
+    }
+
+    /// The component most of `bone`'s landmarks (except the reference) fall in.
+    fn vote(&self, plan: &Plan, bone: Bone, comps: &Components) -> Option<u32> {
+        let mut votes: BTreeMap<u32, usize> = BTreeMap::new();
+        for (name, l) in &plan.landmarks {
+            if l.bone != bone || name == REFERENCE_LANDMARK {
+                continue;
+            }
+            let p = Vector3::from(l.position_mm);
+            if let Some(id) = self.component_near(&comps.ids, &p) {
+                *votes.entry(id).or_default() += 1;
+            }
+        }
+        votes
+            .into_iter()
+            .max_by(|(ia, va), (ib, vb)| {
+                va.cmp(vb)
+                    .then(comps.sizes[*ia as usize - 1].cmp(&comps.sizes[*ib as usize - 1]))
+                    .then(ib.cmp(ia))
+            })
+            .map(|(id, _)| id)
+    }
+}
+
+fn bone_name(bone: Bone) -> &'static str {
+    match bone {
+        Bone::Femur => "femur",
+        Bone::Tibia => "tibia",
+    }
+}
+
+/// Mean position of `bone`'s landmarks other than the reference.
+fn landmark_mean(plan: &Plan, bone: Bone) -> Option<Vector3<f64>> {
+    let pts: Vec<Vector3<f64>> = plan
+        .landmarks
+        .iter()
+        .filter(|(n, l)| l.bone == bone && n.as_str() != REFERENCE_LANDMARK)
+        .map(|(_, l)| Vector3::from(l.position_mm))
+        .collect();
+    if pts.is_empty() {
+        return None;
+    }
+    Some(pts.iter().sum::<Vector3<f64>>() / pts.len() as f64)
+}
+
+/// Segments femur and tibia in `ct` (HU) with the landmarks of `plan` (see the module rules).
+/// Refuses a CT whose voxels do not match its dimensions, a plan without `knee_centre`, and a
+/// bone that no landmark finds at this threshold (the error names the bone).
+pub fn segment_bones(ct: &Volume, plan: &Plan, opts: &SegmentOptions) -> Result<BoneSegmentation> {
+    let dims = ct.geometry.dims;
+    let n = dims[0] * dims[1] * dims[2];
+    if n == 0 || ct.voxels.len() != n {
+        return Err(Error::Config(format!(
+            "CT holds {} voxels for dimensions {dims:?}",
+            ct.voxels.len()
+        )));
+    }
+    if n > opts.max_voxels {
+        return Err(Error::Config(format!(
+            "CT has {n} voxels, above the segmentation limit of {}",
+            opts.max_voxels
+        )));
+    }
+    if !opts.threshold_hu.is_finite() {
+        return Err(Error::Config(format!(
+            "segmentation threshold {} HU is not finite",
+            opts.threshold_hu
+        )));
+    }
+    if !(opts.landmark_search_mm.is_finite() && opts.landmark_search_mm >= 0.0) {
+        return Err(Error::Config(format!(
+            "landmark search radius {} mm is not a non-negative number",
+            opts.landmark_search_mm
+        )));
+    }
+    let reference = knee_centre(plan)?;
+    let locator = Locator::new(&ct.geometry, opts.landmark_search_mm)?;
+
+    let mut mask: Vec<bool> = ct.voxels.iter().map(|&v| v >= opts.threshold_hu).collect();
+    if opts.fill_holes {
+        fill_slice_holes(&mut mask, dims);
+    }
+    let comps = components(&mask, dims);
+    let refuse = |bone: Bone, why: &str| {
+        Error::Config(format!(
+            "segmentation: no {} found at threshold {} HU: {why}",
+            bone_name(bone),
+            opts.threshold_hu
+        ))
+    };
+    let no_bone = "no bone voxel within the landmark search radius of its landmarks";
+    let femur_c = locator
+        .vote(plan, Bone::Femur, &comps)
+        .ok_or_else(|| refuse(Bone::Femur, no_bone))?;
+    let tibia_c = locator
+        .vote(plan, Bone::Tibia, &comps)
+        .ok_or_else(|| refuse(Bone::Tibia, no_bone))?;
+
+    let mut labels = vec![LABEL_BACKGROUND; n];
+    let mut used_other = 0usize; // counted pieces that are neither bone
+    let split = femur_c == tibia_c;
+    if split {
+        let fm = landmark_mean(plan, Bone::Femur).ok_or_else(|| refuse(Bone::Femur, no_bone))?;
+        let tm = landmark_mean(plan, Bone::Tibia).ok_or_else(|| refuse(Bone::Tibia, no_bone))?;
+        let axis = fm - tm;
+        if axis.norm() < 1e-6 {
+            return Err(Error::Config(
+                "segmentation: femur and tibia landmarks coincide; cannot split the joint".into(),
+            ));
+        }
+        let axis = axis.normalize();
+        let point = match plan.landmarks.get(PLATEAU_LANDMARK) {
+            Some(l) => (reference + Vector3::from(l.position_mm)) / 2.0,
+            None => (fm + tm) / 2.0,
+        };
+        let side = |l: usize| {
+            let (i, j, k) = (
+                l % dims[0],
+                (l / dims[0]) % dims[1],
+                l / (dims[0] * dims[1]),
+            );
+            let p = ct.geometry.index_to_lps([i as f64, j as f64, k as f64]);
+            (p.coords - point).dot(&axis) >= 0.0
+        };
+        let above: Vec<bool> = (0..n).map(|l| comps.ids[l] == femur_c && side(l)).collect();
+        let below: Vec<bool> = (0..n)
+            .map(|l| comps.ids[l] == femur_c && !side(l))
+            .collect();
+        for (bone, half, label) in [
+            (Bone::Femur, above, LABEL_FEMUR),
+            (Bone::Tibia, below, LABEL_TIBIA),
+        ] {
+            let sub = components(&half, dims);
+            let c = locator.vote(plan, bone, &sub).ok_or_else(|| {
+                refuse(
+                    bone,
+                    "its landmarks find no bone on its side of the joint split",
+                )
+            })?;
+            for (lab, &id) in labels.iter_mut().zip(&sub.ids) {
+                if id == c {
+                    *lab = label;
+                }
+            }
+            used_other += sub
+                .sizes
+                .iter()
+                .enumerate()
+                .filter(|&(i, &s)| i as u32 + 1 != c && s >= opts.min_component_voxels)
+                .count();
+        }
+    } else {
+        for (lab, &id) in labels.iter_mut().zip(&comps.ids) {
+            if id == femur_c {
+                *lab = LABEL_FEMUR;
+            } else if id == tibia_c {
+                *lab = LABEL_TIBIA;
+            }
+        }
+    }
+    let other_components = used_other
+        + comps
+            .sizes
+            .iter()
+            .enumerate()
+            .filter(|&(i, &s)| {
+                let id = i as u32 + 1;
+                id != femur_c && id != tibia_c && s >= opts.min_component_voxels
+            })
+            .count();
+    let femur = describe(&labels, LABEL_FEMUR, &ct.geometry, &reference)
+        .ok_or_else(|| refuse(Bone::Femur, "its component is empty"))?;
+    let tibia = describe(&labels, LABEL_TIBIA, &ct.geometry, &reference)
+        .ok_or_else(|| refuse(Bone::Tibia, "its component is empty"))?;
+    Ok(BoneSegmentation {
+        dims,
+        labels,
+        threshold_hu: opts.threshold_hu,
+        split_at_joint: split,
+        femur,
+        tibia,
+        other_components,
+    })
+}
+
+/// Descriptor of the voxels labelled `label` (`None` when there are none).
+fn describe(
+    labels: &[u8],
+    label: u8,
+    geometry: &VolumeGeometry,
+    reference: &Vector3<f64>,
+) -> Option<BoneDescriptor> {
+    let [nx, ny, _] = geometry.dims;
+    let point = |l: usize| {
+        let (i, j, k) = (l % nx, (l / nx) % ny, l / (nx * ny));
+        geometry.index_to_lps([i as f64, j as f64, k as f64]).coords
+    };
+    let members: Vec<usize> = (0..labels.len()).filter(|&l| labels[l] == label).collect();
+    if members.is_empty() {
+        return None;
+    }
+    let count = members.len() as f64;
+    let mean = members.iter().map(|&l| point(l)).sum::<Vector3<f64>>() / count;
+    let mut cov = Matrix3::zeros();
+    for &l in &members {
+        let d = point(l) - mean;
+        cov += d * d.transpose();
+    }
+    cov /= count;
+    let eig = SymmetricEigen::new(cov);
+    let mut order = [0usize, 1, 2];
+    order.sort_by(|&a, &b| {
+        eig.eigenvalues[b]
+            .total_cmp(&eig.eigenvalues[a])
+            .then(a.cmp(&b))
+    });
+    let fix_sign = |v: Vector3<f64>| {
+        let big = (0..3)
+            .max_by(|&a, &b| v[a].abs().total_cmp(&v[b].abs()).then(b.cmp(&a)))
+            .unwrap_or(0);
+        if v[big] < 0.0 { -v } else { v }
+    };
+    let e0 = fix_sign(eig.eigenvectors.column(order[0]).normalize());
+    let e1 = fix_sign(eig.eigenvectors.column(order[1]).normalize());
+    let e2 = e0.cross(&e1).normalize();
+    let axes = [e0, e1, e2];
+    let mut extents = [[f64::INFINITY, f64::NEG_INFINITY]; 3];
+    for &l in &members {
+        let d = point(l) - mean;
+        for (e, a) in extents.iter_mut().zip(&axes) {
+            let t = d.dot(a);
+            e[0] = e[0].min(t);
+            e[1] = e[1].max(t);
+        }
+    }
+    let voxel_ml = geometry
+        .lps_from_index
+        .fixed_view::<3, 3>(0, 0)
+        .determinant()
+        .abs()
+        / 1000.0;
+    Some(BoneDescriptor {
+        voxels: members.len(),
+        volume_ml: count * voxel_ml,
+        centroid_mm: (mean - reference).into(),
+        principal_axes: axes.map(|a| a.into()),
+        axis_sd_mm: order.map(|o| eig.eigenvalues[o].max(0.0).sqrt()),
+        extents_mm: extents,
+    })
+}
+
+#[cfg(test)]
+pub(crate) mod testkit {
+    //! An in-memory synthetic knee CT at a chosen voxel size, with its anatomy and plan.
+    use nalgebra::{Point3, Translation3, UnitQuaternion, Vector3};
+
+    use crate::geom::Pose;
+    use crate::ingest::case::{CASE_FORMAT_VERSION, KneeSide, Plan};
+    use crate::ingest::volume::{Modality, Provenance, Volume, VolumeFormat};
+    use crate::synth::anatomy::Anatomy;
+    use crate::synth::imaging::{CT_RESCALE_INTERCEPT, ct_geometry, ct_stored};
+
+    /// A right knee like `synth::generate` builds it, CT at `spacing_mm` isotropic.
+    pub(crate) fn knee_ct(spacing_mm: f64, noise: bool) -> (Anatomy, Plan, Volume) {
+        let knee = Point3::new(-95.0, 12.0, -415.0);
+        let rot = UnitQuaternion::from_euler_angles(
+            0.5f64.to_radians(),
+            2.0f64.to_radians(),
+            4.0f64.to_radians(),
+        );
+        let ct_from_anat = Pose::from_parts(Translation3::from(knee.coords), rot);
+        let anatomy = Anatomy::standard(KneeSide::Right, ct_from_anat, 1.0);
+        let (planes, landmarks) = anatomy.plan(9.0, 8.0, 3.0);
+        let plan = Plan {
+            format_version: CASE_FORMAT_VERSION,
+            frame: "CT_LPS_mm".into(),
+            planes,
+            landmarks: landmarks.into_iter().collect(),
+        };
+        // Field of view (anatomical): x ±56, y −54..50, z −72..82 mm.
+        let extent = [112.0, 104.0, 154.0];
+        let dims = extent.map(|e: f64| (e / spacing_mm).round() as usize);
+        let centre = ct_from_anat * Point3::from(Vector3::new(0.0, -2.0, 5.0));
+        let geometry = ct_geometry(dims, [spacing_mm; 3], centre);
+        let stored = ct_stored(&anatomy, &geometry, 5, noise);
+        let voxels = stored
+            .iter()
+            .map(|&s| (f64::from(s) + CT_RESCALE_INTERCEPT) as f32)
+            .collect();
+        let ct = Volume {
+            geometry,
+            voxels,
+            modality: Modality::Ct,
+            provenance: Provenance {
+                format: VolumeFormat::Nifti1,
+                sources: Vec::new(),
+                series_uid: None,
+                transfer_syntax: None,
+                warnings: Vec::new(),
+            },
+        };
+        (anatomy, plan, ct)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synth::anatomy::Structure;
+
+    /// Voxel-centre fraction of the CT grid inside `s`, with its centroid (CT LPS).
+    fn truth(
+        a: &crate::synth::anatomy::Anatomy,
+        g: &VolumeGeometry,
+        s: Structure,
+    ) -> (Vec<bool>, Vector3<f64>) {
+        let anat_from_ct = a.ct_from_anat.inverse();
+        let [nx, ny, nz] = g.dims;
+        let mut inside = vec![false; g.len()];
+        let mut sum = Vector3::zeros();
+        let mut count = 0.0;
+        for k in 0..nz {
+            for j in 0..ny {
+                for i in 0..nx {
+                    let p = g.index_to_lps([i as f64, j as f64, k as f64]);
+                    if a.structure_sdf(s, &(anat_from_ct * p).coords) < 0.0 {
+                        inside[g.linear(i, j, k)] = true;
+                        sum += p.coords;
+                        count += 1.0;
+                    }
+                }
+            }
+        }
+        (inside, sum / count)
+    }
+
+    #[test]
+    fn descriptors_match_the_analytic_knee() {
+        let (anatomy, plan, ct) = testkit::knee_ct(1.2, true);
+        let seg = segment_bones(&ct, &plan, &SegmentOptions::default()).unwrap();
+        let reference = knee_centre(&plan).unwrap();
+        let voxel_ml = 1.2f64.powi(3) / 1000.0;
+        assert_eq!(seg.labels.len(), ct.voxels.len());
+        assert!(!seg.split_at_joint);
+        let labelled = seg.labels.iter().filter(|&&l| l != 0).count();
+        assert_eq!(labelled, seg.femur.voxels + seg.tibia.voxels);
+        for (s, label, d) in [
+            (Structure::Femur, LABEL_FEMUR, &seg.femur),
+            (Structure::Tibia, LABEL_TIBIA, &seg.tibia),
+        ] {
+            let (inside, c) = truth(&anatomy, &ct.geometry, s);
+            let want = c - reference;
+            let err = (Vector3::from(d.centroid_mm) - want).norm();
+            let truth_ml = inside.iter().filter(|&&b| b).count() as f64 * voxel_ml;
+            let hits = seg
+                .labels
+                .iter()
+                .zip(&inside)
+                .filter(|&(&l, &b)| l == label && b)
+                .count();
+            let dice =
+                2.0 * hits as f64 / (d.voxels + inside.iter().filter(|&&b| b).count()) as f64;
+            println!(
+                "{s:?}: centroid error {err:.2} mm, volume {:.1} ml vs truth {truth_ml:.1} ml, \
+                 dice {dice:.3}, axes {:?}, sd {:?}",
+                d.volume_ml, d.principal_axes, d.axis_sd_mm
+            );
+            assert!(err < 2.0, "{s:?} centroid off by {err} mm");
+            assert!((d.volume_ml / truth_ml - 1.0).abs() < 0.08, "{s:?} volume");
+            assert!(dice > 0.93, "{s:?} dice {dice}");
+            // The long axis runs along the leg (CT z), right-handed frame.
+            let a0 = Vector3::from(d.principal_axes[0]);
+            assert!(a0.z.abs() > 0.9, "{s:?} long axis {a0:?}");
+            let m = Matrix3::from_columns(&d.principal_axes.map(Vector3::from));
+            assert!((m.determinant() - 1.0).abs() < 1e-9);
+            for (e, sd) in d.extents_mm.iter().zip(d.axis_sd_mm) {
+                assert!(e[0] < -sd && e[1] > sd, "{e:?} vs sd {sd}");
+            }
+        }
+        // The patella and fibula are neither femur nor tibia, and they are counted as other.
+        for s in [Structure::Patella, Structure::Fibula] {
+            let (inside, _) = truth(&anatomy, &ct.geometry, s);
+            let n = inside.iter().filter(|&&b| b).count();
+            let labelled = seg
+                .labels
+                .iter()
+                .zip(&inside)
+                .filter(|&(&l, &b)| l != 0 && b)
+                .count();
+            println!("{s:?}: {labelled} of {n} voxels labelled as femur/tibia");
+            assert!(n > 1000 && labelled == 0, "{s:?}: {labelled} of {n}");
+        }
+        assert!(seg.other_components >= 2, "{}", seg.other_components);
+        // Deterministic.
+        let again = segment_bones(&ct, &plan, &SegmentOptions::default()).unwrap();
+        assert_eq!(again, seg);
+    }
+
+    #[test]
+    fn a_bridged_joint_is_split_at_the_joint_plane() {
+        let (anatomy, plan, mut ct) = testkit::knee_ct(1.5, false);
+        // A bony bridge (osteophyte) through the joint space at the medial condyle.
+        let ct_from_anat = anatomy.ct_from_anat;
+        let inv = ct.geometry.lps_from_index.try_inverse().unwrap();
+        for z in -12..=12 {
+            for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                let p = ct_from_anat
+                    * Point3::new(21.0 + dx as f64 * 1.5, 6.0 + dy as f64 * 1.5, z as f64);
+                let c = inv.transform_point(&p);
+                let l = ct.geometry.linear(
+                    c.x.round() as usize,
+                    c.y.round() as usize,
+                    c.z.round() as usize,
+                );
+                ct.voxels[l] = 1200.0;
+            }
+        }
+        let seg = segment_bones(&ct, &plan, &SegmentOptions::default()).unwrap();
+        assert!(seg.split_at_joint);
+        let reference = knee_centre(&plan).unwrap();
+        for (s, d) in [
+            (Structure::Femur, &seg.femur),
+            (Structure::Tibia, &seg.tibia),
+        ] {
+            let (_, c) = truth(&anatomy, &ct.geometry, s);
+            let err = (Vector3::from(d.centroid_mm) - (c - reference)).norm();
+            println!("split {s:?}: centroid error {err:.2} mm");
+            assert!(err < 2.5, "{s:?} {err}");
+        }
+    }
+
+    #[test]
+    fn refuses_a_threshold_that_leaves_no_bone_and_a_plan_without_reference() {
+        let (_, mut plan, ct) = testkit::knee_ct(3.0, false);
+        let opts = SegmentOptions {
+            threshold_hu: 3000.0,
+            ..Default::default()
+        };
+        let e = segment_bones(&ct, &plan, &opts).unwrap_err().to_string();
+        assert!(e.contains("no femur found at threshold 3000 HU"), "{e}");
+        // Only the tibia missing: its landmarks moved far from any bone.
+        let mut far = plan.clone();
+        for l in far.landmarks.values_mut() {
+            if l.bone == Bone::Tibia {
+                l.position_mm = [1e4, 1e4, 1e4];
+            }
+        }
+        let e = segment_bones(&ct, &far, &SegmentOptions::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("no tibia found"), "{e}");
+        let nan = SegmentOptions {
+            threshold_hu: f32::NAN,
+            ..Default::default()
+        };
+        assert!(segment_bones(&ct, &plan, &nan).is_err());
+        plan.landmarks.remove(REFERENCE_LANDMARK);
+        let e = segment_bones(&ct, &plan, &SegmentOptions::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("knee_centre"), "{e}");
+        let mut short = ct.clone();
+        short.voxels.pop();
+        assert!(segment_bones(&short, &plan, &SegmentOptions::default()).is_err());
+    }
+
+    #[test]
+    fn components_and_hole_filling_on_a_toy_grid() {
+        // Two 6-separated blobs and one diagonal neighbour (not 6-connected).
+        let dims = [5, 4, 3];
+        let mut m = vec![false; 60];
+        let g = VolumeGeometry::axis_aligned(dims, [1.0; 3], [0.0; 3]);
+        for (i, j, k) in [(0, 0, 0), (1, 0, 0), (1, 1, 0), (3, 3, 2), (4, 2, 1)] {
+            m[g.linear(i, j, k)] = true;
+        }
+        let c = components(&m, dims);
+        assert_eq!(c.sizes, vec![3, 1, 1]);
+        assert_eq!(c.ids[g.linear(1, 1, 0)], 1);
+        // A ring with a hole in a slice is filled; an open notch is not.
+        let dims = [5, 5, 1];
+        let g = VolumeGeometry::axis_aligned(dims, [1.0; 3], [0.0; 3]);
+        let mut m = vec![false; 25];
+        for (i, j) in [
+            (1, 1),
+            (2, 1),
+            (3, 1),
+            (1, 2),
+            (3, 2),
+            (1, 3),
+            (2, 3),
+            (3, 3),
+        ] {
+            m[g.linear(i, j, 0)] = true;
+        }
+        let mut filled = m.clone();
+        fill_slice_holes(&mut filled, dims);
+        assert!(filled[g.linear(2, 2, 0)]);
+        m[g.linear(2, 3, 0)] = false;
+        let mut open = m.clone();
+        fill_slice_holes(&mut open, dims);
+        assert_eq!(open, m);
+    }
+}
