@@ -255,7 +255,7 @@ impl<'a> Locator<'a> {
             let r = (self.search_mm / spacing[a]).ceil().max(0.0);
             let l = (c[a] - r).floor().max(0.0);
             let h = (c[a] + r).ceil().min(dims[a] as f64 - 1.0);
-            if !(l <= h) {
+            if l.is_nan() || h.is_nan() || l > h {
                 return None;
             }
             lo[a] = l as usize;
