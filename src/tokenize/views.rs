@@ -468,6 +468,10 @@ mod tests {
     /// says: per plane, the segmentation and the windowed PNG vs the analytic bone section.
     #[test]
     fn key_views_show_the_bone_cut_where_ground_truth_says() {
+        // 1 mm voxels: nearest-neighbour labels are within half a voxel of the surface, and the
+        // 200 HU threshold sits ~0.4 mm outside it, so a section's edge band is ~1 mm wide.
+        const LABEL_IOU: f64 = 0.88;
+        const LABEL_CENTROID_MM: f64 = 1.0;
         let (anatomy, plan, ct) = testkit::knee_ct(1.0, true);
         let seg = segment_bones(&ct, &plan, &SegmentOptions::default()).unwrap();
         let opts = KeyViewOptions::default();
@@ -500,6 +504,7 @@ mod tests {
             // [truth ∧ seg, truth ∨ seg] and centroid sums, for labels and for the PNG.
             let mut lab = Overlap::default();
             let mut img = Overlap::default();
+            let mut off = Overlap::default();
             for y in 0..g.height {
                 for x in 0..g.width {
                     let p = g.pixel_to_lps(x as f64, y as f64);
@@ -510,19 +515,40 @@ mod tests {
                         .any(|&s| anatomy.structure_sdf(s, &q) < 0.0);
                     let xy = [x as f64, y as f64];
                     lab.add(truth, label_at(p) == label, xy);
+                    // The same truth 3 mm off along the view's columns: a misplaced view.
+                    let q3 = (anat_from_ct
+                        * Point3::from(g.pixel_to_lps(x as f64 + 3.0 / g.spacing_mm, y as f64)))
+                    .coords;
+                    off.add(
+                        anatomy.structure_sdf(structure, &q3) < 0.0,
+                        label_at(p) == label,
+                        xy,
+                    );
                     img.add(any_bone, gray[y * g.width + x] > gray_threshold, xy);
                 }
             }
             let (iou, dc) = lab.result(g.spacing_mm);
             let (iou_png, dc_png) = img.result(g.spacing_mm);
+            let (iou_off, dc_off) = off.result(g.spacing_mm);
             println!(
                 "{}: section {:.0} mm², labels IoU {iou:.3} centroid {dc:.2} mm; \
-                 PNG IoU {iou_png:.3} centroid {dc_png:.2} mm",
+                 PNG IoU {iou_png:.3} centroid {dc_png:.2} mm; \
+                 3 mm misplaced: IoU {iou_off:.3} centroid {dc_off:.2} mm",
                 view.plane,
                 lab.truth as f64 * g.spacing_mm * g.spacing_mm
             );
             assert!(lab.truth > 300, "{}: plane misses its bone", view.plane);
-            assert!(iou >= 0.85 && dc <= 1.5, "{}: {iou} {dc}", view.plane);
+            // The tolerance tells a 3 mm misplacement apart.
+            assert!(
+                iou_off < LABEL_IOU || dc_off > LABEL_CENTROID_MM,
+                "{}: misplaced by 3 mm yet IoU {iou_off}, centroid {dc_off}",
+                view.plane
+            );
+            assert!(
+                iou >= LABEL_IOU && dc <= LABEL_CENTROID_MM,
+                "{}: {iou} {dc}",
+                view.plane
+            );
             assert!(
                 iou_png >= 0.85 && dc_png <= 1.5,
                 "{}: {iou_png} {dc_png}",
