@@ -81,6 +81,30 @@ pub enum Command {
         #[arg(long)]
         added_tokens: Option<PathBuf>,
     },
+    /// Tokenize a case: write its PIT, TAST and AGT texts, the PIT images and the token QA
+    /// into a folder (replaced as a whole, atomically).
+    Tokenize {
+        /// Case folder.
+        case: PathBuf,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Decode action tokens (`<AGT>…</AGT>` or bare actions) into millimetres; a malformed
+    /// text is refused with the byte where it goes wrong.
+    Decode {
+        /// The action text.
+        text: String,
+        /// The case's `plan.json`, to print targets in CT LPS mm too.
+        #[arg(long)]
+        plan: Option<PathBuf>,
+        /// Safety state the text starts in: `root` (no alignment) or `root_aligned_<plane>`.
+        #[arg(long, default_value = "root")]
+        start: String,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Measure reader throughput on a case (use a `bench` profile case).
     Bench {
         /// Case folder.
@@ -201,6 +225,13 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Demo { dir } => demo(dir),
+        Command::Tokenize { case, out } => tokenize(&case, &out),
+        Command::Decode {
+            text,
+            plan,
+            start,
+            json,
+        } => decode(&text, plan.as_deref(), &start, json),
         Command::Inspect { case, json } => inspect(&case, json),
         Command::Bench { case, repeat } => bench(&case, repeat),
         Command::Deid {
@@ -560,5 +591,102 @@ fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> anyhow::Result<()> {
     let tmp = path.with_file_name(format!(".{name}.partial-{}", std::process::id()));
     std::fs::write(&tmp, bytes).with_context(|| tmp.display().to_string())?;
     std::fs::rename(&tmp, path).with_context(|| path.display().to_string())?;
+    Ok(())
+}
+
+fn tokenize(dir: &std::path::Path, out: &std::path::Path) -> anyhow::Result<()> {
+    let t0 = Instant::now();
+    let case = Case::open(dir)?;
+    let (preop, streams) = rayon::join(
+        || crate::ingest::preop::read_preop(&case, &Default::default()),
+        || read_streams(&case),
+    );
+    let (preop, streams) = (preop?, streams?);
+    let aligned = crate::align::run::align_case(
+        &case,
+        &streams,
+        &preop.plan,
+        &preop.registration,
+        &Default::default(),
+    )?;
+    let tokens = crate::tokenize::run::tokenize_case(
+        &case,
+        &streams,
+        &preop,
+        &aligned,
+        &Default::default(),
+    )?;
+    let files = crate::tokenize::run::write_token_dir(&tokens, &aligned.timeline, out)?;
+    let q = &tokens.qa;
+    println!(
+        "{}: {} TAST blocks (mean {:.1} tokens), PIT {} tokens, {} actions ({} safety violations), {} values out of range → {} ({} files) in {:.2} s",
+        case.manifest.case_id,
+        tokens.tast.text.len(),
+        q.tast_tokens_mean,
+        q.pit_tokens,
+        tokens.actions.len(),
+        q.safety_violations,
+        q.out_of_range.total(),
+        out.display(),
+        files,
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn decode(
+    text: &str,
+    plan: Option<&std::path::Path>,
+    start: &str,
+    json: bool,
+) -> anyhow::Result<()> {
+    use crate::tokenize::{agt, safety::SafetyState};
+    let anchor = match plan {
+        Some(p) => {
+            let plan = crate::ingest::preop::read_plan(p, &Default::default())?;
+            Some(crate::tokenize::text::KneeAnchor::from_plan(&plan, p)?)
+        }
+        None => None,
+    };
+    let state = match start.strip_prefix("root_aligned_") {
+        None if start == "root" => SafetyState::Free,
+        Some(p) => SafetyState::Aligned(agt::plane_id(p).with_context(|| {
+            format!("--start {start}: {p:?} is not a plane id")
+        })?),
+        None => anyhow::bail!("--start {start}: expected root or root_aligned_<plane>"),
+    };
+    let actions = agt::parse_any(text).map_err(|e| {
+        let shown: String = text.chars().take(200).collect();
+        let caret = " ".repeat(text[..e.offset.min(text.len())].chars().count());
+        anyhow::anyhow!("action text, byte {}: {}\n  {shown}\n  {caret}^", e.offset, e.message)
+    })?;
+    if let Err((i, v)) = crate::tokenize::safety::check_order(state, &actions) {
+        anyhow::bail!("action {} ({}): {v}", i + 1, actions[i].text());
+    }
+    let decoded: Vec<_> = actions.iter().map(|a| a.decode(anchor.as_ref())).collect();
+    if json {
+        println!("{}", serde_json::to_string_pretty(&decoded)?);
+        return Ok(());
+    }
+    let xyz = |v: [f64; 3]| format!("({:.3}, {:.3}, {:.3})", v[0], v[1], v[2]);
+    for d in decoded {
+        let mut line = d.primitive.to_string();
+        if let Some(b) = d.bone {
+            line += &format!(" {}", serde_json::to_value(b)?.as_str().unwrap_or("?"));
+        }
+        if let Some(p) = d.plane {
+            line += &format!(" {p}");
+        }
+        if let Some(t) = d.target_rel_mm {
+            line += &format!(" target {} mm from the knee centre", xyz(t));
+        }
+        if let Some(t) = d.target_ct_mm {
+            line += &format!(" = {} mm CT LPS", xyz(t));
+        }
+        if let Some(depth) = d.depth_mm {
+            line += &format!(" depth {depth:.2} mm");
+        }
+        println!("{line}");
+    }
     Ok(())
 }

@@ -25,7 +25,7 @@ use crate::ingest::preop::Preop;
 use super::registry::{LANDMARK_IDS, quantizer};
 use super::segment::{BoneDescriptor, SegmentOptions, segment_bones};
 use super::text::{KneeAnchor, OutOfRangeCounts, TokenWriter};
-use super::views::{PitImageOptions, PitImages, pit_images};
+use super::views::{PitImages, PitOptions as PitImageOptions, pit_images};
 
 /// How the PIT block is built.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]

@@ -206,3 +206,89 @@ pub fn tokenize_case(
         qa,
     })
 }
+
+/// Writes a tokenized case into `out` (replaced as a whole: built in a sibling temporary
+/// folder, then renamed): `pit.txt`, `tast.tsv` (step, t_ns, tokens, text), `agt.jsonl` (one
+/// action row per line), `qa.json`, `views.json` with the geometry of `views/*.png`, and the
+/// ROI tensor as `roi_ct.nii.gz` (+ `roi_mr.nii.gz`). Returns the number of files written.
+pub fn write_token_dir(
+    tokens: &CaseTokens,
+    timeline: &crate::align::timeline::Timeline,
+    out: &std::path::Path,
+) -> Result<usize> {
+    use crate::error::{Error, IoContext};
+    use std::fmt::Write as _;
+    let name = out
+        .file_name()
+        .and_then(|n| n.to_str())
+        .ok_or_else(|| Error::Config(format!("{}: not a folder name", out.display())))?;
+    let tmp = out.with_file_name(format!(".{name}.partial-{}", std::process::id()));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).at(&tmp)?;
+    }
+    std::fs::create_dir_all(tmp.join("views")).at(&tmp)?;
+    let mut files = 0;
+    let mut put = |rel: &str, bytes: &[u8]| -> Result<()> {
+        let p = tmp.join(rel);
+        files += 1;
+        std::fs::write(&p, bytes).at(&p)
+    };
+    put("pit.txt", format!("{}\n", tokens.pit.text).as_bytes())?;
+    let mut tsv = String::from("step\tt_ns\ttokens\ttext\n");
+    for (k, (text, n)) in tokens.tast.text.iter().zip(&tokens.tast.tokens).enumerate() {
+        let _ = writeln!(tsv, "{k}\t{}\t{n}\t{text}", timeline.grid.t(k));
+    }
+    put("tast.tsv", tsv.as_bytes())?;
+    let mut agt = String::new();
+    for row in &tokens.actions {
+        agt += &serde_json::to_string(row).map_err(|e| Error::Config(format!("JSON: {e}")))?;
+        agt.push('\n');
+    }
+    put("agt.jsonl", agt.as_bytes())?;
+    put("qa.json", pretty(&tokens.qa)?.as_bytes())?;
+    let images = &tokens.pit.images;
+    let mut views = Vec::new();
+    for m in &images.mips {
+        let rel = format!("views/mip_{}.png", m.view);
+        put(&rel, &m.png)?;
+        views.push(serde_json::json!({
+            "file": rel, "kind": "mip", "view": m.view, "width": m.width, "height": m.height,
+            "spacing_mm": m.spacing_mm, "projection_lps": m.projection_lps,
+            "right_lps": m.right_lps, "up_lps": m.up_lps,
+        }));
+    }
+    for v in &images.key_views {
+        let rel = format!("views/{}_{:+.1}mm.png", v.plane, v.offset_mm);
+        put(&rel, &v.png)?;
+        views.push(serde_json::json!({
+            "file": rel, "kind": "key_view", "plane": v.plane, "offset_mm": v.offset_mm,
+            "geometry": v.geometry,
+        }));
+    }
+    put("views.json", pretty(&views)?.as_bytes())?;
+    let roi = &images.roi;
+    let geometry = crate::geom::VolumeGeometry {
+        dims: roi.dims,
+        lps_from_index: nalgebra::Matrix4::from_fn(|r, c| roi.lps_from_index[r][c]),
+    };
+    for (rel, data) in std::iter::once(("roi_ct.nii.gz", &roi.ct)).chain(roi.mr.iter().map(|m| ("roi_mr.nii.gz", m))) {
+        crate::export::nifti_write::write_nifti(
+            &tmp.join(rel),
+            &geometry,
+            crate::export::nifti_write::NiftiData::F32(data),
+            "arthrocut PIT ROI",
+        )?;
+        files += 1;
+    }
+    if out.exists() {
+        std::fs::remove_dir_all(out).at(out)?;
+    }
+    std::fs::rename(&tmp, out).at(out)?;
+    Ok(files)
+}
+
+fn pretty<T: Serialize>(v: &T) -> Result<String> {
+    serde_json::to_string_pretty(v)
+        .map(|s| s + "\n")
+        .map_err(|e| crate::error::Error::Config(format!("JSON: {e}")))
+}
