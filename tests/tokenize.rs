@@ -75,7 +75,10 @@ fn every_ground_truth_action_is_encoded_and_admissible_at_its_step() {
             text.starts_with(&format!("<{}>", t["command"].as_str().unwrap())),
             "{text} vs {t}"
         );
-        assert_eq!(row["action"]["plane"].as_str(), t["plane"].as_str().filter(|_| t["command"] != "MOVE"));
+        assert_eq!(
+            row["action"]["plane"].as_str(),
+            t["plane"].as_str().filter(|_| t["command"] != "MOVE")
+        );
         assert!(
             row["violation"].is_null(),
             "ground truth {text} at step {} is not admissible: {}",
@@ -113,7 +116,10 @@ fn every_ground_truth_action_is_encoded_and_admissible_at_its_step() {
             assert!((depth - t["depth_mm"].as_f64().unwrap()).abs() <= 0.051);
         }
     }
-    eprintln!("{} actions, worst quantization error {worst_mm:.4} mm", rows.len());
+    eprintln!(
+        "{} actions, worst quantization error {worst_mm:.4} mm",
+        rows.len()
+    );
 }
 
 #[test]
@@ -129,7 +135,10 @@ fn tast_blocks_cover_every_step_and_mark_dropouts_na() {
         let cols: Vec<&str> = l.split('\t').collect();
         assert_eq!(cols[0], k.to_string());
         let text = cols[3];
-        assert!(text.starts_with("<TAST><FEMUR>") && text.ends_with("</TAST>"), "{text}");
+        assert!(
+            text.starts_with("<TAST><FEMUR>") && text.ends_with("</TAST>"),
+            "{text}"
+        );
         let n: usize = cols[2].parse().unwrap();
         assert_eq!(n, text.matches('<').count(), "token count of step {k}");
         tokens.push(n);
@@ -146,7 +155,8 @@ fn tast_blocks_cover_every_step_and_mark_dropouts_na() {
     .unwrap();
     assert!(!dropouts.as_array().unwrap().is_empty());
     assert!(
-        groups_na.get("FEMUR").copied().unwrap_or(0) + groups_na.get("TIBIA").copied().unwrap_or(0) > 0,
+        groups_na.get("FEMUR").copied().unwrap_or(0) + groups_na.get("TIBIA").copied().unwrap_or(0)
+            > 0,
         "{groups_na:?}"
     );
     // Only the first steps (before any action) have no previous action.
@@ -168,10 +178,14 @@ fn tast_blocks_cover_every_step_and_mark_dropouts_na() {
 
 #[test]
 fn decode_prints_millimetres_and_refuses_malformed_text_with_the_byte() {
-    let ok = arthrocut(&["decode", "<AGT><MOVE><FEMUR><POS_0512><POS_0000><POS_1023></AGT>"]);
+    let ok = arthrocut(&[
+        "decode",
+        "<AGT><MOVE><FEMUR><POS_0512><POS_0000><POS_1023></AGT>",
+    ]);
     assert!(ok.ok, "{}", ok.stderr);
     assert!(
-        ok.stdout.contains("MOVE femur target (0.125, -127.875, 127.875) mm"),
+        ok.stdout
+            .contains("MOVE femur target (0.125, -127.875, 127.875) mm"),
         "{}",
         ok.stdout
     );
@@ -181,7 +195,10 @@ fn decode_prints_millimetres_and_refuses_malformed_text_with_the_byte() {
             "byte 24: <DEPTH_1024> is not a depth_mm token",
         ),
         ("<AGT><MOVE><FEMUR><POS_0512>", "byte 28: the text ends"),
-        ("<AGT><CUT><PLANE_tibial><DEPTH_0100></AGT>", "without a preceding ALIGN"),
+        (
+            "<AGT><CUT><PLANE_tibial><DEPTH_0100></AGT>",
+            "without a preceding ALIGN",
+        ),
         (
             "<AGT><ALIGN><PLANE_tibial><POS_0512><POS_0512><POS_0512><MOVE><TIBIA><POS_0512><POS_0512><POS_0512><CUT><PLANE_tibial><DEPTH_0100></AGT>",
             "action 3",
@@ -200,5 +217,9 @@ fn decode_prints_millimetres_and_refuses_malformed_text_with_the_byte() {
         "root_aligned_tibial",
     ]);
     assert!(r.ok, "{}", r.stderr);
-    assert!(r.stdout.contains("CUT tibial depth 10.05 mm"), "{}", r.stdout);
+    assert!(
+        r.stdout.contains("CUT tibial depth 10.05 mm"),
+        "{}",
+        r.stdout
+    );
 }

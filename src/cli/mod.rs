@@ -650,15 +650,20 @@ fn decode(
     };
     let state = match start.strip_prefix("root_aligned_") {
         None if start == "root" => SafetyState::Free,
-        Some(p) => SafetyState::Aligned(agt::plane_id(p).with_context(|| {
-            format!("--start {start}: {p:?} is not a plane id")
-        })?),
+        Some(p) => SafetyState::Aligned(
+            agt::plane_id(p)
+                .with_context(|| format!("--start {start}: {p:?} is not a plane id"))?,
+        ),
         None => anyhow::bail!("--start {start}: expected root or root_aligned_<plane>"),
     };
     let actions = agt::parse_any(text).map_err(|e| {
         let shown: String = text.chars().take(200).collect();
         let caret = " ".repeat(text[..e.offset.min(text.len())].chars().count());
-        anyhow::anyhow!("action text, byte {}: {}\n  {shown}\n  {caret}^", e.offset, e.message)
+        anyhow::anyhow!(
+            "action text, byte {}: {}\n  {shown}\n  {caret}^",
+            e.offset,
+            e.message
+        )
     })?;
     if let Err((i, v)) = crate::tokenize::safety::check_order(state, &actions) {
         anyhow::bail!("action {} ({}): {v}", i + 1, actions[i].text());

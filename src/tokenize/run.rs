@@ -13,7 +13,9 @@ use super::agt::Action;
 use super::pit::{PitBlock, PitOptions, pit_block};
 use super::registry::OutOfRange;
 use super::safety::{Admissible, SafetyLimits, SafetyState, admissible};
-use super::tast::{DepthSummary, TastBlocks, TastFrames, TastOptions, depth_summaries, tast_blocks};
+use super::tast::{
+    DepthSummary, TastBlocks, TastFrames, TastOptions, depth_summaries, tast_blocks,
+};
 use super::text::{KneeAnchor, OutOfRangeCounts};
 
 /// How a case is tokenized.
@@ -59,6 +61,8 @@ pub struct TokenQa {
     pub out_of_range: OutOfRangeCounts,
     /// TAST groups written `<NA>`, by group.
     pub missing: std::collections::BTreeMap<&'static str, u64>,
+    /// Steps whose blade was beyond the plane-relative ranges (`<FAR>`, not an error).
+    pub blade_far_steps: u64,
     /// Motion commands outside the grid (not placed).
     pub commands_outside_grid: usize,
     /// Actions the safety mask does not admit.
@@ -84,6 +88,19 @@ pub struct CaseTokens {
     pub depth: Vec<DepthSummary>,
     /// QA counts.
     pub qa: TokenQa,
+}
+
+/// The latest tracked blade state at or before `step`, no older than `max_age_ns`.
+fn recent_blade(
+    timeline: &crate::align::timeline::Timeline,
+    step: usize,
+    max_age_ns: i64,
+) -> Option<&crate::align::timeline::BladePlane> {
+    let at = timeline.grid.t(step);
+    (0..=step)
+        .rev()
+        .take_while(|&k| at - timeline.grid.t(k) <= max_age_ns)
+        .find_map(|k| timeline.blade_plane[k].as_ref())
 }
 
 /// Tokenizes an aligned case.
@@ -132,6 +149,7 @@ pub fn tokenize_case(
         let adm = admissible(
             state,
             timeline.phase_plane[step],
+            recent_blade(timeline, step, options.safety.approach_max_age_ns),
             timeline.blade_plane[step].as_ref(),
             plan,
             &options.safety,
@@ -180,14 +198,27 @@ pub fn tokenize_case(
         .iter()
         .filter_map(|r| r.action.map(|a| (r.step, a)))
         .collect();
+    let rgbd_t_ns: Vec<i64> = streams
+        .rgbd
+        .as_ref()
+        .map(|(index, _)| {
+            index
+                .frames
+                .iter()
+                .map(|f| timeline.clocks.camera.to_reference(f.t_dev_ns))
+                .collect()
+        })
+        .unwrap_or_default();
     let tast = tast_blocks(
         timeline,
         &frames,
         plan,
         &issued,
-        Some(&depth),
+        &rgbd_t_ns,
+        &depth,
         &options.tast,
     );
+    qa.blade_far_steps = tast.blade_far;
     qa.out_of_range.merge(&pit.out_of_range);
     qa.out_of_range.merge(&tast.out_of_range);
     qa.missing = tast.missing.clone();
@@ -271,7 +302,9 @@ pub fn write_token_dir(
         dims: roi.dims,
         lps_from_index: nalgebra::Matrix4::from_fn(|r, c| roi.lps_from_index[r][c]),
     };
-    for (rel, data) in std::iter::once(("roi_ct.nii.gz", &roi.ct)).chain(roi.mr.iter().map(|m| ("roi_mr.nii.gz", m))) {
+    for (rel, data) in std::iter::once(("roi_ct.nii.gz", &roi.ct))
+        .chain(roi.mr.iter().map(|m| ("roi_mr.nii.gz", m)))
+    {
         crate::export::nifti_write::write_nifti(
             &tmp.join(rel),
             &geometry,

@@ -5,12 +5,15 @@
 //! - MOVE is always admissible, with every target coordinate inside the workspace box around
 //!   the knee centre; it ends any alignment.
 //! - ALIGN on plane `p` is admissible only during `p`'s resection phase and with the blade
-//!   tracked inside `p`'s approach zone (distance and angle to the plane).
+//!   inside `p`'s approach zone (distance and angle to the plane) at its latest tracked state,
+//!   at most [`SafetyLimits::approach_max_age_ns`] old (the robot holds still before an ALIGN;
+//!   a short occlusion of a marker does not void the approach).
 //! - CUT on `p` is admissible only when the last action was an ALIGN or CUT on `p` (no CUT
 //!   before a valid ALIGN), with the blade tracked on `p` within the cut tolerance, and to a
 //!   depth of at most the planned depth plus a margin.
 //!
-//! With the blade untracked (a tracker dropout) neither ALIGN nor CUT is admissible.
+//! A CUT needs the blade tracked at its own step; with no recent tracked state neither ALIGN
+//! nor CUT is admissible.
 
 use serde::Serialize;
 
@@ -27,13 +30,16 @@ pub struct SafetyLimits {
     pub approach_distance_mm: f64,
     /// Largest blade angle to the plane at which an ALIGN may start, degrees.
     pub approach_angle_deg: f64,
+    /// Oldest tracked blade state an ALIGN may rely on, ns.
+    pub approach_max_age_ns: i64,
     /// Largest |blade distance| to the plane at which a CUT may start, mm.
     pub cut_distance_mm: f64,
     /// Largest blade angle to the plane at which a CUT may start, degrees.
     pub cut_angle_deg: f64,
     /// How far a CUT may go beyond the planned depth, mm.
     pub depth_margin_mm: f64,
-    /// Half-size of the MOVE/ALIGN workspace box around the knee centre, mm.
+    /// Half-size of the MOVE/ALIGN workspace box around the knee centre, mm (default: the
+    /// whole `position_mm` range; set it to the robot's reachable box at the site).
     pub workspace_half_mm: f64,
 }
 
@@ -42,10 +48,11 @@ impl Default for SafetyLimits {
         SafetyLimits {
             approach_distance_mm: 30.0,
             approach_angle_deg: 15.0,
+            approach_max_age_ns: 1_000_000_000,
             cut_distance_mm: 1.0,
             cut_angle_deg: 2.0,
             depth_margin_mm: 2.0,
-            workspace_half_mm: 120.0,
+            workspace_half_mm: 128.0,
         }
     }
 }
@@ -115,11 +122,13 @@ fn range_bins(qz: &Quantizer, lo: f64, hi: f64) -> BinRange {
     [lo, hi]
 }
 
-/// The admissible set at a step in `state`, with `phase_plane` the resection phase under way
-/// and `blade` the blade against that plane (`None` when untracked).
+/// The admissible set at a step in `state`, with `phase_plane` the resection phase under way,
+/// `recent` the latest tracked blade state against that plane (within the approach age) and
+/// `blade` the state at this step (`None` when untracked).
 pub fn admissible(
     state: SafetyState,
     phase_plane: Option<&'static str>,
+    recent: Option<&BladePlane>,
     blade: Option<&BladePlane>,
     plan: &Plan,
     limits: &SafetyLimits,
@@ -135,7 +144,7 @@ pub fn admissible(
         depth_bins: None,
     };
     let on_phase = |b: &&BladePlane| Some(b.plane) == phase_plane;
-    if let Some(b) = blade.filter(on_phase)
+    if let Some(b) = recent.filter(on_phase)
         && b.distance_mm.abs() <= limits.approach_distance_mm
         && b.angle_deg <= limits.approach_angle_deg
     {
@@ -284,12 +293,20 @@ mod tests {
             depth: 400,
         };
         let on = blade(0.2, 0.5);
-        let free = admissible(SafetyState::Free, Some("tibial"), Some(&on), &p, &l);
+        let free = admissible(
+            SafetyState::Free,
+            Some("tibial"),
+            Some(&on),
+            Some(&on),
+            &p,
+            &l,
+        );
         assert_eq!(free.primitives, vec!["MOVE", "ALIGN"]);
         assert!(free.check(&cut).unwrap_err().0.contains("no ALIGN"));
         let aligned = admissible(
             SafetyState::Aligned("tibial"),
             Some("tibial"),
+            Some(&on),
             Some(&on),
             &p,
             &l,
@@ -312,13 +329,31 @@ mod tests {
         let off = admissible(
             SafetyState::Aligned("tibial"),
             Some("tibial"),
+            Some(&on),
             Some(&blade(3.0, 0.5)),
             &p,
             &l,
         );
         assert!(off.check(&cut).unwrap_err().0.contains("cut tolerance"));
-        let blind = admissible(SafetyState::Aligned("tibial"), Some("tibial"), None, &p, &l);
-        assert_eq!(blind.primitives, vec!["MOVE"]);
+        // A recent state allows the ALIGN, but a CUT needs the blade tracked now.
+        let blind = admissible(
+            SafetyState::Aligned("tibial"),
+            Some("tibial"),
+            Some(&on),
+            None,
+            &p,
+            &l,
+        );
+        assert_eq!(blind.primitives, vec!["MOVE", "ALIGN"]);
+        let lost = admissible(
+            SafetyState::Aligned("tibial"),
+            Some("tibial"),
+            None,
+            None,
+            &p,
+            &l,
+        );
+        assert_eq!(lost.primitives, vec!["MOVE"]);
     }
 
     #[test]
@@ -330,7 +365,7 @@ mod tests {
             target: [512; 3],
         };
         let near = blade(25.0, 3.0);
-        admissible(SafetyState::Free, Some("tibial"), Some(&near), &p, &l)
+        admissible(SafetyState::Free, Some("tibial"), Some(&near), None, &p, &l)
             .check(&align)
             .unwrap();
         for (phase, b) in [
@@ -339,7 +374,7 @@ mod tests {
             (Some("tibial"), blade(5.0, 40.0)),
         ] {
             assert!(
-                admissible(SafetyState::Free, phase, Some(&b), &p, &l)
+                admissible(SafetyState::Free, phase, Some(&b), Some(&b), &p, &l)
                     .check(&align)
                     .is_err()
             );
@@ -348,7 +383,11 @@ mod tests {
             bone: Bone::Femur,
             target: [0, 512, 512],
         };
-        let e = admissible(SafetyState::Free, None, None, &p, &l)
+        let site = SafetyLimits {
+            workspace_half_mm: 100.0,
+            ..l
+        };
+        let e = admissible(SafetyState::Free, None, None, None, &p, &site)
             .check(&far_move)
             .unwrap_err();
         assert!(e.0.contains("workspace"), "{e}");

@@ -5,12 +5,14 @@
 //!
 //! ```text
 //! <TAST>
-//!   <FEMUR> POS×3 U×6     blade origin and rotation (6D) in the femur's CT frame
-//!   <TIBIA> POS×3 U×6     the same in the tibia's CT frame
-//!   <JOINT> POS×3 U×6     tibia CT frame in the femur CT frame (knee-centre displacement, 6D)
-//!   <BLADE> PLANE DIST TILT TILT   blade against the phase's planned plane
+//!   <FEMUR> WS×3 U×6      blade origin and rotation (6D) in the femur's CT frame
+//!   <TIBIA> WS×3 U×6      the same in the tibia's CT frame
+//!   <JOINT> WS×3 U×6      tibia CT frame in the femur CT frame (knee-centre displacement, 6D)
+//!   <BLADE> PLANE DIST TILT TILT   blade against the phase's planned plane (PLANE <FAR>
+//!                                  beyond ±25.6 mm or ±12.8°)
 //!   <ROBOT> Q×j QD×j TAU×j         joint state (a missing group is one <NA>)
-//!   <RGBD> RNG RNG                 depth summary of the nearest frame: median, 10th percentile
+//!   <RGBD> RNG RNG                 depth summary of the latest frame (causal, within a
+//!                                  maximum age): median, 10th percentile
 //!   <PREV> action                  the last action issued before this step
 //! </TAST>
 //! ```
@@ -24,6 +26,7 @@ use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 use serde::Serialize;
 
+use crate::align::query::latest_at;
 use crate::align::timeline::Timeline;
 use crate::error::{Error, Result};
 use crate::geom::Pose;
@@ -189,7 +192,7 @@ pub fn rotation_6d(r: &Matrix3<f64>) -> [f64; 6] {
 /// How TAST blocks are tokenized.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct TastOptions {
-    /// Largest age of an RGB-D frame still referenced, ns (else `<RGBD><NA>`).
+    /// Largest age of the latest RGB-D frame still referenced, ns (else `<RGBD><NA>`).
     pub max_rgbd_age_ns: i64,
 }
 
@@ -212,10 +215,12 @@ pub struct TastBlocks {
     pub out_of_range: OutOfRangeCounts,
     /// Groups written as `<NA>`, by group keyword.
     pub missing: std::collections::BTreeMap<&'static str, u64>,
+    /// Steps whose blade was beyond the plane-relative ranges (`<FAR>`).
+    pub blade_far: u64,
 }
 
 struct Fields {
-    pos: &'static Quantizer,
+    ws: &'static Quantizer,
     unit: &'static Quantizer,
     dist: &'static Quantizer,
     tilt: &'static Quantizer,
@@ -228,7 +233,7 @@ struct Fields {
 fn fields() -> Fields {
     let f = |n| quantizer(n).expect("registry field");
     Fields {
-        pos: f("position_mm"),
+        ws: f("workspace_mm"),
         unit: f("unit_component"),
         dist: f("plane_distance_mm"),
         tilt: f("tilt_deg"),
@@ -240,29 +245,32 @@ fn fields() -> Fields {
 }
 
 fn pose_group(w: &mut TokenWriter, f: &Fields, pos_rel: [f64; 3], rot: &Matrix3<f64>) {
-    w.values(f.pos, &pos_rel);
+    w.values(f.ws, &pos_rel);
     w.values(f.unit, &rotation_6d(rot));
 }
 
 /// Tokenizes every step of `timeline`. `actions` are the issued actions with their steps (in
-/// step order); `depth` the per-frame depth summaries of the timeline's RGB-D index.
+/// step order); `rgbd_t_ns` the reference times of the RGB-D frames and `depth` their depth
+/// summaries (both empty without a camera).
 pub fn tast_blocks(
     timeline: &Timeline,
     frames: &TastFrames,
     plan: &Plan,
     actions: &[(usize, Action)],
-    depth: Option<&[DepthSummary]>,
+    rgbd_t_ns: &[i64],
+    depth: &[DepthSummary],
     options: &TastOptions,
 ) -> TastBlocks {
     let f = fields();
     let j = timeline.joints;
     let c = frames.anchor.knee_centre_mm;
     let knee = Vector3::from(c);
-    let per_step: Vec<(String, u32, OutOfRangeCounts, u8)> = (0..timeline.grid.len)
+    let per_step: Vec<(String, u32, OutOfRangeCounts, u8, bool)> = (0..timeline.grid.len)
         .into_par_iter()
         .map(|k| {
             let mut w = TokenWriter::with_capacity(48 + 3 * j);
             let mut missing = 0u8;
+            let mut far = false;
             w.keyword("<TAST>");
             for (bit, (kw, bone)) in [("<FEMUR>", Bone::Femur), ("<TIBIA>", Bone::Tibia)]
                 .into_iter()
@@ -307,9 +315,17 @@ pub fn tast_blocks(
             match blade {
                 Some((id, b)) => {
                     w.keyword(&format!("<PLANE_{id}>"));
-                    w.value(f.dist, b.distance_mm);
-                    w.value(f.tilt, b.tilt_u_deg);
-                    w.value(f.tilt, b.tilt_v_deg);
+                    let near = f.dist.quantize(b.distance_mm).is_ok()
+                        && f.tilt.quantize(b.tilt_u_deg).is_ok()
+                        && f.tilt.quantize(b.tilt_v_deg).is_ok();
+                    if near {
+                        w.value(f.dist, b.distance_mm);
+                        w.value(f.tilt, b.tilt_u_deg);
+                        w.value(f.tilt, b.tilt_v_deg);
+                    } else {
+                        w.keyword("<FAR>");
+                        far = true;
+                    }
                 }
                 None => {
                     w.keyword("<NA>");
@@ -331,9 +347,10 @@ pub fn tast_blocks(
                 missing |= 1 << 4;
             }
             w.keyword("<RGBD>");
-            let summary = timeline.rgbd_frame[k]
-                .filter(|_| timeline.rgbd_age_ns[k].abs() <= options.max_rgbd_age_ns)
-                .and_then(|i| depth?.get(i as usize))
+            let at = timeline.grid.t(k);
+            let summary = latest_at(rgbd_t_ns, at)
+                .filter(|&i| at - rgbd_t_ns[i] <= options.max_rgbd_age_ns)
+                .and_then(|i| depth.get(i))
                 .filter(|d| d.median_mm.is_finite());
             match summary {
                 Some(d) => {
@@ -352,12 +369,13 @@ pub fn tast_blocks(
                 None => w.keyword("<NA>"),
             }
             w.keyword("</TAST>");
-            (w.text, w.tokens as u32, w.out_of_range, missing)
+            (w.text, w.tokens as u32, w.out_of_range, missing, far)
         })
         .collect();
     let mut out = TastBlocks::default();
     const GROUPS: [&str; 6] = ["FEMUR", "TIBIA", "JOINT", "BLADE", "ROBOT", "RGBD"];
-    for (text, n, oor, missing) in per_step {
+    for (text, n, oor, missing, far) in per_step {
+        out.blade_far += far as u64;
         out.text.push(text);
         out.tokens.push(n);
         out.out_of_range.merge(&oor);
