@@ -3,3 +3,6 @@
 //! qform and scaling) serves `arthrocut volume` and the case generator.
 
 pub mod nifti_write;
+pub mod parquet;
+pub mod schema;
+pub mod timeline_shard;
