@@ -223,3 +223,67 @@ fn decode_prints_millimetres_and_refuses_malformed_text_with_the_byte() {
         r.stdout
     );
 }
+
+/// The TAST blade group agrees with the timeline's blade-to-plane distance (itself checked
+/// against the generator's truth in tests/align.rs) to within half a `plane_distance_mm` bin,
+/// and during every CUT the blade reads on the plane.
+#[test]
+fn tast_blade_distances_match_the_timeline_within_half_a_bin() {
+    use arthrocut::ingest::case_streams::{Case, read_streams};
+    use arthrocut::tokenize::registry::quantizer;
+    let case = Case::open(&fixture()).unwrap();
+    let preop = arthrocut::ingest::preop::read_preop(&case, &Default::default()).unwrap();
+    let streams = read_streams(&case).unwrap();
+    let aligned = arthrocut::align::run::align_case(
+        &case,
+        &streams,
+        &preop.plan,
+        &preop.registration,
+        &Default::default(),
+    )
+    .unwrap();
+    let tokens = arthrocut::tokenize::run::tokenize_case(
+        &case,
+        &streams,
+        &preop,
+        &aligned,
+        &Default::default(),
+    )
+    .unwrap();
+    let dist = quantizer("plane_distance_mm").unwrap();
+    let (mut compared, mut worst) = (0, 0.0f64);
+    for (k, text) in tokens.tast.text.iter().enumerate() {
+        let Some(bp) = aligned.timeline.blade_plane[k] else {
+            assert!(text.contains("<BLADE><NA>"), "step {k}: {text}");
+            continue;
+        };
+        let group = &text[text.find("<BLADE>").unwrap()..text.find("<ROBOT>").unwrap()];
+        assert!(
+            group.starts_with(&format!("<BLADE><PLANE_{}>", bp.plane)),
+            "{group}"
+        );
+        if group.ends_with("<FAR>") {
+            assert!(
+                bp.distance_mm.abs() > 25.6 || bp.angle_deg > 12.8,
+                "step {k}: {bp:?}"
+            );
+            continue;
+        }
+        let tok = &group[group.find("<DIST_").unwrap()..];
+        let tok = &tok[..=tok.find('>').unwrap()];
+        let d = dist.dequantize(dist.parse_token(tok).unwrap()).unwrap();
+        worst = worst.max((d - bp.distance_mm).abs());
+        compared += 1;
+    }
+    assert!(compared > 300, "{compared}");
+    assert!(worst <= 0.05 + 1e-9, "worst {worst} mm");
+    // At each CUT the blade is on its plane within the cut tolerance.
+    for row in &tokens.actions {
+        if let Some(arthrocut::tokenize::agt::Action::Cut { plane, .. }) = row.action {
+            let bp = aligned.timeline.blade_plane[row.step].unwrap();
+            assert_eq!(bp.plane, plane);
+            assert!(bp.distance_mm.abs() < 1.0 && bp.angle_deg < 2.0, "{bp:?}");
+        }
+    }
+    eprintln!("{compared} steps compared, worst {worst:.4} mm");
+}

@@ -4,6 +4,7 @@
 use serde::Serialize;
 
 use crate::align::run::Aligned;
+use crate::align::timeline::{BladePlane, Timeline, blade_against_plane};
 use crate::error::Result;
 use crate::ingest::case_streams::{Case, Streams};
 use crate::ingest::console::ConsoleEvent;
@@ -90,17 +91,41 @@ pub struct CaseTokens {
     pub qa: TokenQa,
 }
 
-/// The latest tracked blade state at or before `step`, no older than `max_age_ns`.
+/// The blade against the phase's plane at `step` from the latest tracked end-effector and
+/// bone poses no older than `max_age_ns` (the bone and the robot hold still before an ALIGN,
+/// so a short marker occlusion does not void the approach).
 fn recent_blade(
-    timeline: &crate::align::timeline::Timeline,
+    timeline: &Timeline,
+    frames: &TastFrames,
+    plan: &crate::ingest::case::Plan,
     step: usize,
     max_age_ns: i64,
-) -> Option<&crate::align::timeline::BladePlane> {
+) -> Option<BladePlane> {
+    let id = timeline.phase_plane[step]?;
+    let plane = plan.planes.iter().find(|p| p.id == id)?;
     let at = timeline.grid.t(step);
-    (0..=step)
-        .rev()
-        .take_while(|&k| at - timeline.grid.t(k) <= max_age_ns)
-        .find_map(|k| timeline.blade_plane[k].as_ref())
+    let latest = |col: &crate::align::timeline::PoseColumn| {
+        (0..=step)
+            .rev()
+            .take_while(|&k| at - timeline.grid.t(k) <= max_age_ns)
+            .find(|&k| col.valid[k])
+    };
+    let bone_col = match plane.bone {
+        crate::ingest::case::Bone::Femur => &timeline.femur,
+        crate::ingest::case::Bone::Tibia => &timeline.tibia,
+    };
+    let p = frames.ct_from_blade_at(
+        timeline,
+        plane.bone,
+        latest(bone_col)?,
+        latest(&timeline.end_effector)?,
+    )?;
+    let (distance_mm, angle_deg) = blade_against_plane(&p, plane);
+    Some(BladePlane {
+        plane: id,
+        distance_mm,
+        angle_deg,
+    })
 }
 
 /// Tokenizes an aligned case.
@@ -149,7 +174,14 @@ pub fn tokenize_case(
         let adm = admissible(
             state,
             timeline.phase_plane[step],
-            recent_blade(timeline, step, options.safety.approach_max_age_ns),
+            recent_blade(
+                timeline,
+                &frames,
+                plan,
+                step,
+                options.safety.approach_max_age_ns,
+            )
+            .as_ref(),
             timeline.blade_plane[step].as_ref(),
             plan,
             &options.safety,
@@ -216,7 +248,10 @@ pub fn tokenize_case(
         &issued,
         &rgbd_t_ns,
         &depth,
-        &options.tast,
+        options
+            .tast
+            .max_rgbd_age_ns
+            .unwrap_or((1.5 * case.manifest.clock.camera_period_ms * 1e6).round() as i64),
     );
     qa.blade_far_steps = tast.blade_far;
     qa.out_of_range.merge(&pit.out_of_range);
@@ -244,7 +279,7 @@ pub fn tokenize_case(
 /// ROI tensor as `roi_ct.nii.gz` (+ `roi_mr.nii.gz`). Returns the number of files written.
 pub fn write_token_dir(
     tokens: &CaseTokens,
-    timeline: &crate::align::timeline::Timeline,
+    timeline: &Timeline,
     out: &std::path::Path,
 ) -> Result<usize> {
     use crate::error::{Error, IoContext};

@@ -124,16 +124,28 @@ impl TastFrames {
     /// `tracker_from_ct` of `bone` at step `k`.
     fn tracker_from_ct(&self, t: &Timeline, bone: Bone, k: usize) -> Option<Pose> {
         Some(match bone {
-            Bone::Femur => t.femur.pose(k)? * self.femur_marker_from_ct.inverse(),
-            Bone::Tibia => t.tibia.pose(k)? * self.tibia_marker_from_ct.inverse(),
+            Bone::Femur => t.femur.pose(k)? * self.femur_marker_from_ct,
+            Bone::Tibia => t.tibia.pose(k)? * self.tibia_marker_from_ct,
         })
     }
 
     /// The blade in `bone`'s CT frame at step `k` (`None` when either is untracked).
     pub fn ct_from_blade(&self, t: &Timeline, bone: Bone, k: usize) -> Option<Pose> {
+        self.ct_from_blade_at(t, bone, k, k)
+    }
+
+    /// The blade in `bone`'s CT frame from the bone's pose at step `k_bone` and the end
+    /// effector's at step `k_ee`.
+    pub fn ct_from_blade_at(
+        &self,
+        t: &Timeline,
+        bone: Bone,
+        k_bone: usize,
+        k_ee: usize,
+    ) -> Option<Pose> {
         Some(
-            self.tracker_from_ct(t, bone, k)?.inverse()
-                * t.end_effector.pose(k)?
+            self.tracker_from_ct(t, bone, k_bone)?.inverse()
+                * t.end_effector.pose(k_ee)?
                 * self.ee_from_blade,
         )
     }
@@ -190,18 +202,11 @@ pub fn rotation_6d(r: &Matrix3<f64>) -> [f64; 6] {
 }
 
 /// How TAST blocks are tokenized.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct TastOptions {
-    /// Largest age of the latest RGB-D frame still referenced, ns (else `<RGBD><NA>`).
-    pub max_rgbd_age_ns: i64,
-}
-
-impl Default for TastOptions {
-    fn default() -> Self {
-        TastOptions {
-            max_rgbd_age_ns: 50_000_000,
-        }
-    }
+    /// Largest age of the latest RGB-D frame still referenced, ns (else `<RGBD><NA>`);
+    /// `None`: 1.5 camera periods of the case (`clock.camera_period_ms`).
+    pub max_rgbd_age_ns: Option<i64>,
 }
 
 /// The TAST blocks of a timeline.
@@ -259,7 +264,7 @@ pub fn tast_blocks(
     actions: &[(usize, Action)],
     rgbd_t_ns: &[i64],
     depth: &[DepthSummary],
-    options: &TastOptions,
+    max_rgbd_age_ns: i64,
 ) -> TastBlocks {
     let f = fields();
     let j = timeline.joints;
@@ -349,7 +354,7 @@ pub fn tast_blocks(
             w.keyword("<RGBD>");
             let at = timeline.grid.t(k);
             let summary = latest_at(rgbd_t_ns, at)
-                .filter(|&i| at - rgbd_t_ns[i] <= options.max_rgbd_age_ns)
+                .filter(|&i| at - rgbd_t_ns[i] <= max_rgbd_age_ns)
                 .and_then(|i| depth.get(i))
                 .filter(|d| d.median_mm.is_finite());
             match summary {
