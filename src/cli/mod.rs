@@ -534,6 +534,38 @@ fn bench(dir: &std::path::Path, repeat: usize) -> anyhow::Result<()> {
         rows as f64 / best_all
     );
     println!("{}", crate::tokenize::mpr::bench_reslice());
+
+    // Tokenize: PIT (segmentation, ROI, views), RGB-D depth summaries, TAST and AGT.
+    let preop = crate::ingest::preop::read_preop(&case, &Default::default())?;
+    let aligned = crate::align::run::align_case(&case, &streams, &plan, &reg, &options)?;
+    let mut best = f64::INFINITY;
+    let mut tokens = None;
+    for _ in 0..repeat.max(1) {
+        let t = Instant::now();
+        let out = crate::tokenize::run::tokenize_case(
+            &case,
+            &streams,
+            &preop,
+            &aligned,
+            &Default::default(),
+        )?;
+        best = best.min(t.elapsed().as_secs_f64());
+        tokens = Some(out);
+    }
+    if let Some(tk) = tokens {
+        let n: u64 = tk.tast.tokens.iter().map(|&n| u64::from(n)).sum::<u64>()
+            + tk.pit.tokens as u64
+            + tk.actions.len() as u64 * 5;
+        println!(
+            "{:<28} {n:>8} tokens in {:>7.3} s = {:>7.0} tokens/s ({} TAST blocks, {} depth frames decoded, PIT with {} key views)",
+            "tokenize: whole stage",
+            best,
+            n as f64 / best,
+            tk.tast.text.len(),
+            tk.depth.len(),
+            tk.pit.images.key_views.len()
+        );
+    }
     Ok(())
 }
 

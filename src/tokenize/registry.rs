@@ -190,7 +190,7 @@ pub const QUANTIZERS: &[Quantizer] = &[
         name: "volume_ml",
         prefix: "VOL",
         unit: "ml",
-        meaning: "segmented bone volume inside the PIT region of interest",
+        meaning: "segmented bone volume within the CT field of view",
         min: 0.0,
         max: 1024.0,
         bins: 256,
