@@ -81,6 +81,13 @@ pub enum Command {
         #[arg(long)]
         added_tokens: Option<PathBuf>,
     },
+    /// Write the AGT action grammar (XGrammar EBNF, llama.cpp GBNF, Lark) for constrained
+    /// decoding, one start rule per alignment state (see docs/tokens.md).
+    Grammar {
+        /// Output folder (created if missing).
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Measure reader throughput on a case (use a `bench` profile case).
     Bench {
         /// Case folder.
@@ -197,6 +204,20 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
                 let j = crate::tokenize::registry::added_tokens_json();
                 write_atomic(&p, (serde_json::to_string_pretty(&j)? + "\n").as_bytes())?;
                 println!("added tokens → {}", p.display());
+            }
+            Ok(())
+        }
+        Command::Grammar { out } => {
+            let files = crate::tokenize::grammar::write_grammars(&out)?;
+            let doc = crate::tokenize::registry::registry_doc();
+            println!(
+                "AGT grammar for registry v{} (hash {}): {} files",
+                doc.version,
+                doc.hash,
+                files.len()
+            );
+            for f in &files {
+                println!("  {}", f.display());
             }
             Ok(())
         }
