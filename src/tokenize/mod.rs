@@ -2,6 +2,7 @@
 //! views, and the PIT, TAST and AGT blocks with their safety masks.
 
 pub mod agt;
+pub mod grammar;
 pub mod mpr;
 pub mod pit;
 pub mod registry;
