@@ -590,17 +590,11 @@ fn frame_record(frame: &RgbdFrame) -> String {
     format!("frame {}", frame.counter)
 }
 
-/// Decodes the depth image of `frame` into millimetres along the optical axis, row-major
-/// (`width × height` values). A stored 0 (no return) becomes `NaN`; any other value `v`
-/// becomes `v × depth_scale_m × 1000`. The PNG must be 16-bit single-channel.
-pub fn decode_depth_mm(frame: &RgbdFrame, depth_scale_m: f64) -> Result<Vec<f32>> {
+/// Decodes the depth image of `frame` into its stored 16-bit values, row-major (`width ×
+/// height`; 0 = no return). The PNG must be 16-bit single-channel.
+pub fn decode_depth_raw(frame: &RgbdFrame) -> Result<Vec<u16>> {
     let path = &frame.depth;
     let bad = |m: String| Error::at_record(path, frame_record(frame), m);
-    if !(depth_scale_m.is_finite() && depth_scale_m > 0.0) {
-        return Err(bad(format!(
-            "depth scale {depth_scale_m} m per unit must be positive"
-        )));
-    }
     let file = File::open(path).at(path)?;
     let mut dec = png::Decoder::new(BufReader::new(file));
     dec.set_transformations(png::Transformations::IDENTITY);
@@ -628,10 +622,27 @@ pub fn decode_depth_mm(frame: &RgbdFrame, depth_scale_m: f64) -> Result<Vec<f32>
         .next_frame(&mut buf)
         .map_err(|e| bad(format!("cannot decode PNG: {e}")))?;
     let n = (out.line_size * out.height as usize).min(buf.len());
-    let mm_per_unit = depth_scale_m * 1000.0;
     Ok(buf[..n]
         .chunks_exact(2)
-        .map(|c| match u16::from_be_bytes([c[0], c[1]]) {
+        .map(|c| u16::from_be_bytes([c[0], c[1]]))
+        .collect())
+}
+
+/// Decodes the depth image of `frame` into millimetres along the optical axis, row-major
+/// (`width × height` values). A stored 0 (no return) becomes `NaN`; any other value `v`
+/// becomes `v × depth_scale_m × 1000`. The PNG must be 16-bit single-channel.
+pub fn decode_depth_mm(frame: &RgbdFrame, depth_scale_m: f64) -> Result<Vec<f32>> {
+    if !(depth_scale_m.is_finite() && depth_scale_m > 0.0) {
+        return Err(Error::at_record(
+            &frame.depth,
+            frame_record(frame),
+            format!("depth scale {depth_scale_m} m per unit must be positive"),
+        ));
+    }
+    let mm_per_unit = depth_scale_m * 1000.0;
+    Ok(decode_depth_raw(frame)?
+        .into_iter()
+        .map(|v| match v {
             0 => f32::NAN,
             v => (f64::from(v) * mm_per_unit) as f32,
         })

@@ -31,7 +31,7 @@ use crate::align::timeline::Timeline;
 use crate::error::{Error, Result};
 use crate::geom::Pose;
 use crate::ingest::case::{Bone, Plan, PlannedPlane, Registration};
-use crate::ingest::rgbd::decode_depth_mm;
+use crate::ingest::rgbd::decode_depth_raw;
 use crate::ingest::stream::RgbdIndex;
 
 use super::agt::Action;
@@ -49,38 +49,60 @@ pub struct DepthSummary {
     pub valid_fraction: f64,
 }
 
-/// Decodes every depth image of `index` once (in parallel) and summarizes it; a frame whose
-/// depth is unreadable is an error naming the file and frame.
+/// Decodes every depth image of `index` once (in parallel) and summarizes it from a histogram
+/// of the stored values (exact order statistics in O(pixels)); a frame whose depth is
+/// unreadable is an error naming the file and frame.
 pub fn depth_summaries(index: &RgbdIndex, depth_scale_m: f64) -> Result<Vec<DepthSummary>> {
+    if !(depth_scale_m.is_finite() && depth_scale_m > 0.0) {
+        return Err(Error::invalid(
+            &index.source,
+            format!("depth scale {depth_scale_m} m per unit must be positive"),
+        ));
+    }
+    let mm_per_unit = depth_scale_m * 1000.0;
     index
         .frames
         .par_iter()
-        .map(|f| {
-            let mut d = decode_depth_mm(f, depth_scale_m)?;
-            let n = d.len();
-            d.retain(|v| v.is_finite());
-            let valid_fraction = if n == 0 {
-                0.0
-            } else {
-                d.len() as f64 / n as f64
-            };
-            if d.is_empty() {
-                return Ok(DepthSummary {
-                    median_mm: f64::NAN,
-                    p10_mm: f64::NAN,
-                    valid_fraction,
-                });
-            }
-            let m = d.len() / 2;
-            let median = *d.select_nth_unstable_by(m, f32::total_cmp).1;
-            let k = d.len() / 10;
-            let p10 = *d.select_nth_unstable_by(k, f32::total_cmp).1;
-            Ok(DepthSummary {
-                median_mm: f64::from(median),
-                p10_mm: f64::from(p10),
-                valid_fraction,
-            })
-        })
+        .map_init(
+            || vec![0u32; 1 << 16],
+            |hist, f| {
+                let raw = decode_depth_raw(f)?;
+                hist.iter_mut().for_each(|c| *c = 0);
+                for &v in &raw {
+                    hist[usize::from(v)] += 1;
+                }
+                let valid = raw.len() - hist[0] as usize;
+                let valid_fraction = if raw.is_empty() {
+                    0.0
+                } else {
+                    valid as f64 / raw.len() as f64
+                };
+                // The value of rank `r` (0-based) among the valid pixels.
+                let rank = |r: usize| -> f64 {
+                    let mut seen = 0usize;
+                    for (v, &c) in hist.iter().enumerate().skip(1) {
+                        seen += c as usize;
+                        if seen > r {
+                            return v as f64 * mm_per_unit;
+                        }
+                    }
+                    f64::NAN
+                };
+                Ok(if valid == 0 {
+                    DepthSummary {
+                        median_mm: f64::NAN,
+                        p10_mm: f64::NAN,
+                        valid_fraction,
+                    }
+                } else {
+                    DepthSummary {
+                        median_mm: rank(valid / 2),
+                        p10_mm: rank(valid / 10),
+                        valid_fraction,
+                    }
+                })
+            },
+        )
         .collect()
 }
 
@@ -397,6 +419,55 @@ pub fn tast_blocks(
 mod tests {
     use super::*;
     use nalgebra::{Translation3, UnitQuaternion};
+
+    #[test]
+    fn depth_summaries_are_exact_order_statistics_of_the_valid_pixels() {
+        use crate::ingest::stream::{RgbdFrame, RgbdIndex};
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("d.png");
+        // 40 × 25 pixels: values 0 (no return) on every 7th, else a scrambled ramp.
+        let values: Vec<u16> = (0..1000u32)
+            .map(|i| {
+                if i % 7 == 0 {
+                    0
+                } else {
+                    ((i * 379) % 1000 + 300) as u16
+                }
+            })
+            .collect();
+        let mut bytes = Vec::new();
+        {
+            let mut enc = png::Encoder::new(&mut bytes, 40, 25);
+            enc.set_color(png::ColorType::Grayscale);
+            enc.set_depth(png::BitDepth::Sixteen);
+            let mut w = enc.write_header().unwrap();
+            let be: Vec<u8> = values.iter().flat_map(|v| v.to_be_bytes()).collect();
+            w.write_image_data(&be).unwrap();
+        }
+        std::fs::write(&path, &bytes).unwrap();
+        let frame = RgbdFrame {
+            counter: 1,
+            t_dev_ns: 0,
+            arrival_ns: 0,
+            color: path.clone(),
+            depth: path.clone(),
+        };
+        let index = RgbdIndex {
+            source: dir.path().join("frames.csv"),
+            frames: vec![frame],
+            dropped: Vec::new(),
+            width: 40,
+            height: 25,
+            depth_scale_m: 0.001,
+        };
+        let s = depth_summaries(&index, 0.001).unwrap()[0];
+        let mut valid: Vec<u16> = values.iter().copied().filter(|&v| v > 0).collect();
+        valid.sort_unstable();
+        assert_eq!(s.median_mm, f64::from(valid[valid.len() / 2]));
+        assert_eq!(s.p10_mm, f64::from(valid[valid.len() / 10]));
+        assert!((s.valid_fraction - valid.len() as f64 / 1000.0).abs() < 1e-12);
+        assert!(depth_summaries(&index, 0.0).is_err());
+    }
 
     #[test]
     fn tilts_are_signed_rotations_about_the_plane_axes() {
