@@ -128,13 +128,15 @@ fn tast_blocks_cover_every_step_and_mark_dropouts_na() {
     let out = dir.path().join("tok");
     let summary = tokenize(&fixture(), &out);
     let tast = lines(&out.join("tast.tsv"));
-    assert_eq!(tast[0], "step\tt_ns\ttokens\ttext");
+    assert_eq!(tast[0], "step\tt_ns\ttokens\trgbd_frame\ttext");
     let mut groups_na: BTreeMap<&str, usize> = BTreeMap::new();
     let mut tokens = Vec::new();
     for (k, l) in tast[1..].iter().enumerate() {
         let cols: Vec<&str> = l.split('\t').collect();
         assert_eq!(cols[0], k.to_string());
-        let text = cols[3];
+        let text = cols[4];
+        // A referenced frame goes with a depth summary, and only then.
+        assert_eq!(cols[3].is_empty(), text.contains("<RGBD><NA>"), "step {k}");
         assert!(
             text.starts_with("<TAST><FEMUR>") && text.ends_with("</TAST>"),
             "{text}"

@@ -274,7 +274,7 @@ pub fn tokenize_case(
 }
 
 /// Writes a tokenized case into `out` (replaced as a whole: built in a sibling temporary
-/// folder, then renamed): `pit.txt`, `tast.tsv` (step, t_ns, tokens, text), `agt.jsonl` (one
+/// folder, then renamed): `pit.txt`, `tast.tsv` (step, t_ns, tokens, rgbd_frame, text), `agt.jsonl` (one
 /// action row per line), `qa.json`, `views.json` with the geometry of `views/*.png`, and the
 /// ROI tensor as `roi_ct.nii.gz` (+ `roi_mr.nii.gz`). Returns the number of files written.
 pub fn write_token_dir(
@@ -300,9 +300,11 @@ pub fn write_token_dir(
         std::fs::write(&p, bytes).at(&p)
     };
     put("pit.txt", format!("{}\n", tokens.pit.text).as_bytes())?;
-    let mut tsv = String::from("step\tt_ns\ttokens\ttext\n");
-    for (k, (text, n)) in tokens.tast.text.iter().zip(&tokens.tast.tokens).enumerate() {
-        let _ = writeln!(tsv, "{k}\t{}\t{n}\t{text}", timeline.grid.t(k));
+    let mut tsv = String::from("step\tt_ns\ttokens\trgbd_frame\ttext\n");
+    let t = &tokens.tast;
+    for (k, (text, n)) in t.text.iter().zip(&t.tokens).enumerate() {
+        let frame = t.rgbd_frame[k].map_or(String::new(), |f| f.to_string());
+        let _ = writeln!(tsv, "{k}\t{}\t{n}\t{frame}\t{text}", timeline.grid.t(k));
     }
     put("tast.tsv", tsv.as_bytes())?;
     let mut agt = String::new();

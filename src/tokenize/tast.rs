@@ -238,6 +238,8 @@ pub struct TastBlocks {
     pub text: Vec<String>,
     /// Tokens per step.
     pub tokens: Vec<u32>,
+    /// RGB-D frame (index into the case's frame index) each step's `<RGBD>` group refers to.
+    pub rgbd_frame: Vec<Option<u32>>,
     /// Values written as `<OOR>`.
     pub out_of_range: OutOfRangeCounts,
     /// Groups written as `<NA>`, by group keyword.
@@ -292,116 +294,125 @@ pub fn tast_blocks(
     let j = timeline.joints;
     let c = frames.anchor.knee_centre_mm;
     let knee = Vector3::from(c);
-    let per_step: Vec<(String, u32, OutOfRangeCounts, u8, bool)> = (0..timeline.grid.len)
-        .into_par_iter()
-        .map(|k| {
-            let mut w = TokenWriter::with_capacity(48 + 3 * j);
-            let mut missing = 0u8;
-            let mut far = false;
-            w.keyword("<TAST>");
-            for (bit, (kw, bone)) in [("<FEMUR>", Bone::Femur), ("<TIBIA>", Bone::Tibia)]
-                .into_iter()
-                .enumerate()
-            {
-                w.keyword(kw);
-                match frames.ct_from_blade(timeline, bone, k) {
-                    Some(p) => pose_group(
-                        &mut w,
-                        &f,
-                        frames.anchor.relative(p.translation.vector.into()),
-                        p.rotation.to_rotation_matrix().matrix(),
-                    ),
+    let per_step: Vec<(String, u32, OutOfRangeCounts, u8, bool, Option<u32>)> =
+        (0..timeline.grid.len)
+            .into_par_iter()
+            .map(|k| {
+                let mut w = TokenWriter::with_capacity(48 + 3 * j);
+                let mut missing = 0u8;
+                let mut far = false;
+                w.keyword("<TAST>");
+                for (bit, (kw, bone)) in [("<FEMUR>", Bone::Femur), ("<TIBIA>", Bone::Tibia)]
+                    .into_iter()
+                    .enumerate()
+                {
+                    w.keyword(kw);
+                    match frames.ct_from_blade(timeline, bone, k) {
+                        Some(p) => pose_group(
+                            &mut w,
+                            &f,
+                            frames.anchor.relative(p.translation.vector.into()),
+                            p.rotation.to_rotation_matrix().matrix(),
+                        ),
+                        None => {
+                            w.keyword("<NA>");
+                            missing |= 1 << bit;
+                        }
+                    }
+                }
+                w.keyword("<JOINT>");
+                match frames.femur_ct_from_tibia_ct(timeline, k) {
+                    Some(p) => {
+                        let moved = p * nalgebra::Point3::from(knee);
+                        pose_group(
+                            &mut w,
+                            &f,
+                            (moved.coords - knee).into(),
+                            p.rotation.to_rotation_matrix().matrix(),
+                        )
+                    }
                     None => {
                         w.keyword("<NA>");
-                        missing |= 1 << bit;
+                        missing |= 1 << 2;
                     }
                 }
-            }
-            w.keyword("<JOINT>");
-            match frames.femur_ct_from_tibia_ct(timeline, k) {
-                Some(p) => {
-                    let moved = p * nalgebra::Point3::from(knee);
-                    pose_group(
-                        &mut w,
-                        &f,
-                        (moved.coords - knee).into(),
-                        p.rotation.to_rotation_matrix().matrix(),
-                    )
-                }
-                None => {
-                    w.keyword("<NA>");
-                    missing |= 1 << 2;
-                }
-            }
-            w.keyword("<BLADE>");
-            let blade = timeline.phase_plane[k].and_then(|id| {
-                let plane = plan.planes.iter().find(|p| p.id == id)?;
-                let ct_from_blade = frames.ct_from_blade(timeline, plane.bone, k)?;
-                Some((id, blade_tilt(&ct_from_blade, plane)))
-            });
-            match blade {
-                Some((id, b)) => {
-                    w.keyword(&format!("<PLANE_{id}>"));
-                    let near = f.dist.quantize(b.distance_mm).is_ok()
-                        && f.tilt.quantize(b.tilt_u_deg).is_ok()
-                        && f.tilt.quantize(b.tilt_v_deg).is_ok();
-                    if near {
-                        w.value(f.dist, b.distance_mm);
-                        w.value(f.tilt, b.tilt_u_deg);
-                        w.value(f.tilt, b.tilt_v_deg);
-                    } else {
-                        w.keyword("<FAR>");
-                        far = true;
+                w.keyword("<BLADE>");
+                let blade = timeline.phase_plane[k].and_then(|id| {
+                    let plane = plan.planes.iter().find(|p| p.id == id)?;
+                    let ct_from_blade = frames.ct_from_blade(timeline, plane.bone, k)?;
+                    Some((id, blade_tilt(&ct_from_blade, plane)))
+                });
+                match blade {
+                    Some((id, b)) => {
+                        w.keyword(&format!("<PLANE_{id}>"));
+                        let near = f.dist.quantize(b.distance_mm).is_ok()
+                            && f.tilt.quantize(b.tilt_u_deg).is_ok()
+                            && f.tilt.quantize(b.tilt_v_deg).is_ok();
+                        if near {
+                            w.value(f.dist, b.distance_mm);
+                            w.value(f.tilt, b.tilt_u_deg);
+                            w.value(f.tilt, b.tilt_v_deg);
+                        } else {
+                            w.keyword("<FAR>");
+                            far = true;
+                        }
+                    }
+                    None => {
+                        w.keyword("<NA>");
+                        missing |= 1 << 3;
                     }
                 }
-                None => {
+                w.keyword("<ROBOT>");
+                if timeline.robot_valid[k] {
+                    w.values(f.q, &timeline.q_rad[k * j..(k + 1) * j]);
+                    for (q, col) in [(f.qd, &timeline.qd_rad_s), (f.tau, &timeline.tau_nm)] {
+                        let row = col.get(k * j..(k + 1) * j);
+                        match row.filter(|r| r.iter().all(|v| v.is_finite())) {
+                            Some(r) => w.values(q, r),
+                            None => w.keyword("<NA>"),
+                        }
+                    }
+                } else {
                     w.keyword("<NA>");
-                    missing |= 1 << 3;
+                    missing |= 1 << 4;
                 }
-            }
-            w.keyword("<ROBOT>");
-            if timeline.robot_valid[k] {
-                w.values(f.q, &timeline.q_rad[k * j..(k + 1) * j]);
-                for (q, col) in [(f.qd, &timeline.qd_rad_s), (f.tau, &timeline.tau_nm)] {
-                    let row = col.get(k * j..(k + 1) * j);
-                    match row.filter(|r| r.iter().all(|v| v.is_finite())) {
-                        Some(r) => w.values(q, r),
-                        None => w.keyword("<NA>"),
+                w.keyword("<RGBD>");
+                let at = timeline.grid.t(k);
+                let frame = latest_at(rgbd_t_ns, at)
+                    .filter(|&i| at - rgbd_t_ns[i] <= max_rgbd_age_ns)
+                    .filter(|&i| depth.get(i).is_some_and(|d| d.median_mm.is_finite()));
+                let summary = frame.map(|i| depth[i]);
+                match summary {
+                    Some(d) => {
+                        w.value(f.rng, d.median_mm);
+                        w.value(f.rng, d.p10_mm);
+                    }
+                    None => {
+                        w.keyword("<NA>");
+                        missing |= 1 << 5;
                     }
                 }
-            } else {
-                w.keyword("<NA>");
-                missing |= 1 << 4;
-            }
-            w.keyword("<RGBD>");
-            let at = timeline.grid.t(k);
-            let summary = latest_at(rgbd_t_ns, at)
-                .filter(|&i| at - rgbd_t_ns[i] <= max_rgbd_age_ns)
-                .and_then(|i| depth.get(i))
-                .filter(|d| d.median_mm.is_finite());
-            match summary {
-                Some(d) => {
-                    w.value(f.rng, d.median_mm);
-                    w.value(f.rng, d.p10_mm);
+                w.keyword("<PREV>");
+                let prev = actions.partition_point(|(s, _)| *s < k);
+                match prev.checked_sub(1).map(|i| &actions[i].1) {
+                    Some(a) => a.write(&mut w),
+                    None => w.keyword("<NA>"),
                 }
-                None => {
-                    w.keyword("<NA>");
-                    missing |= 1 << 5;
-                }
-            }
-            w.keyword("<PREV>");
-            let prev = actions.partition_point(|(s, _)| *s < k);
-            match prev.checked_sub(1).map(|i| &actions[i].1) {
-                Some(a) => a.write(&mut w),
-                None => w.keyword("<NA>"),
-            }
-            w.keyword("</TAST>");
-            (w.text, w.tokens as u32, w.out_of_range, missing, far)
-        })
-        .collect();
+                w.keyword("</TAST>");
+                (
+                    w.text,
+                    w.tokens as u32,
+                    w.out_of_range,
+                    missing,
+                    far,
+                    frame.map(|i| i as u32),
+                )
+            })
+            .collect();
     let mut out = TastBlocks::default();
     const GROUPS: [&str; 6] = ["FEMUR", "TIBIA", "JOINT", "BLADE", "ROBOT", "RGBD"];
-    for (text, n, oor, missing, far) in per_step {
+    for (text, n, oor, missing, far, frame) in per_step {
+        out.rgbd_frame.push(frame);
         out.blade_far += far as u64;
         out.text.push(text);
         out.tokens.push(n);
