@@ -112,6 +112,25 @@ pub enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Write the shard schemas (`schemas/shards/<family>.schema.json`) the export stage and
+    /// `validate` check shards against.
+    Schemas {
+        /// Output folder.
+        #[arg(long, default_value = "schemas/shards")]
+        out: PathBuf,
+    },
+    /// Build one case into a dataset folder: ingest → align → tokenize → Parquet shards and
+    /// manifest (per-stage times printed).
+    Build {
+        /// Case folder.
+        case: PathBuf,
+        /// Dataset folder (created if missing; other cases in it are kept).
+        #[arg(long)]
+        out: PathBuf,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Measure reader throughput on a case (use a `bench` profile case).
     Bench {
         /// Case folder.
@@ -247,6 +266,13 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Demo { dir } => demo(dir),
         Command::Tokenize { case, out } => tokenize(&case, &out),
+        Command::Build { case, out, json } => build(&case, &out, json),
+        Command::Schemas { out } => {
+            for p in crate::export::schema::write_shard_schemas(&out)? {
+                println!("{}", p.display());
+            }
+            Ok(())
+        }
         Command::Decode {
             text,
             plan,
@@ -339,10 +365,57 @@ fn demo(dir: PathBuf) -> anyhow::Result<()> {
     println!("\ningest + align (what `arthrocut inspect` reports):");
     let t = Instant::now();
     inspect(&case, false)?;
+    println!("ingest + align took {:.2} s", t.elapsed().as_secs_f64());
+    let dataset = dir.join("dataset");
+    if dataset.exists() {
+        std::fs::remove_dir_all(&dataset)
+            .with_context(|| format!("removing the previous demo dataset {}", dataset.display()))?;
+    }
+    println!("\nbuild (ingest → align → tokenize → export):");
+    build(&case, &dataset, false)?;
     println!(
-        "ingest + align took {:.2} s. Tokenize and export arrive with their issues; the case is at {}",
-        t.elapsed().as_secs_f64(),
-        case.display()
+        "\nthe case is at {}, its dataset at {} (manifest.json lists every shard)",
+        case.display(),
+        dataset.display()
+    );
+    Ok(())
+}
+
+fn build(case: &std::path::Path, dataset: &std::path::Path, json: bool) -> anyhow::Result<()> {
+    let t = Instant::now();
+    let r = crate::export::build::build_case(case, dataset)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+        return Ok(());
+    }
+    println!("case {} → {}", r.case_id, dataset.display());
+    for s in &r.shards {
+        println!(
+            "  {:<9} {:>7} rows {:>10}  {}  blake3 {}",
+            s.family,
+            s.rows,
+            human_bytes(s.bytes),
+            s.path,
+            &s.blake3[..16]
+        );
+    }
+    let q = &r.qa;
+    println!(
+        "  tokens: PIT {}, TAST mean {:.1} per step; {} values out of range, {} safety violations, {} commands outside the grid",
+        q.pit_tokens,
+        q.tast_tokens_mean,
+        q.out_of_range.total(),
+        q.safety_violations,
+        q.commands_outside_grid
+    );
+    let s = &r.times;
+    println!(
+        "  stages: ingest {:.3} s, align {:.3} s, tokenize {:.3} s, export {:.3} s; total {:.3} s",
+        s.ingest_s,
+        s.align_s,
+        s.tokenize_s,
+        s.export_s,
+        t.elapsed().as_secs_f64()
     );
     Ok(())
 }

@@ -1,8 +1,10 @@
-//! Export: writes token rows as versioned, checksummed Parquet shards plus a manifest.
-//! The shard writers arrive with the "Export" issue; [`nifti_write`] (NIfTI-1 with sform,
-//! qform and scaling) serves `arthrocut volume` and the case generator.
+//! Export: versioned, checksummed Parquet shards (timeline, TAST, AGT, PIT) plus a
+//! manifest, built case by case; [`nifti_write`] (NIfTI-1 with sform, qform and scaling)
+//! serves `arthrocut volume`, the token folder's ROI tensor and the case generator.
 
+pub mod build;
 pub mod nifti_write;
 pub mod parquet;
 pub mod schema;
 pub mod timeline_shard;
+pub mod token_shards;

@@ -45,6 +45,8 @@ pub enum FieldType {
     Float64,
     /// Arrow `Utf8`.
     Utf8,
+    /// Arrow `Binary` (PNG bytes).
+    Binary,
     /// Arrow `FixedSizeList<Float64>` (items nullable as Arrow's default list field; the
     /// writers null a whole list, never an item).
     Float64List(ListLen),
@@ -58,6 +60,7 @@ impl fmt::Display for FieldType {
             FieldType::Int64 => f.write_str("int64"),
             FieldType::Float64 => f.write_str("float64"),
             FieldType::Utf8 => f.write_str("utf8"),
+            FieldType::Binary => f.write_str("binary"),
             FieldType::Float64List(ListLen::Fixed(n)) => {
                 write!(f, "fixed_size_list<float64, {n}>")
             }
@@ -84,6 +87,7 @@ impl TryFrom<String> for FieldType {
             "int64" => FieldType::Int64,
             "float64" => FieldType::Float64,
             "utf8" => FieldType::Utf8,
+            "binary" => FieldType::Binary,
             _ => {
                 let len = s
                     .strip_prefix("fixed_size_list<float64, ")
@@ -115,6 +119,7 @@ impl FieldType {
             FieldType::Int64 => DataType::Int64,
             FieldType::Float64 => DataType::Float64,
             FieldType::Utf8 => DataType::Utf8,
+            FieldType::Binary => DataType::Binary,
             FieldType::Float64List(ListLen::Fixed(n)) => DataType::FixedSizeList(
                 Arc::new(Field::new_list_field(DataType::Float64, true)),
                 i32::try_from(*n).ok()?,
@@ -132,6 +137,7 @@ impl FieldType {
             DataType::Int64 => FieldType::Int64,
             DataType::Float64 => FieldType::Float64,
             DataType::Utf8 => FieldType::Utf8,
+            DataType::Binary => FieldType::Binary,
             DataType::FixedSizeList(item, n) if item.data_type() == &DataType::Float64 => {
                 FieldType::Float64List(ListLen::Fixed(usize::try_from(*n).ok()?))
             }
@@ -448,7 +454,9 @@ pub fn check(
 
 /// Every shard family's schema, as committed under `schemas/shards/`.
 pub fn shard_schemas() -> Vec<ShardSchema> {
-    vec![super::timeline_shard::timeline_spec()]
+    let mut v = vec![super::timeline_shard::timeline_spec()];
+    v.extend(super::token_shards::token_specs());
+    v
 }
 
 /// Writes `<dir>/<family>.schema.json` for every family (creating `dir`); returns the paths.
@@ -685,9 +693,32 @@ mod tests {
             let have = std::fs::read_to_string(&path).unwrap_or_default();
             assert!(
                 have == s.to_json(),
-                "{} is stale: regenerate it with export::schema::write_shard_schemas(\"schemas/shards\")",
+                "{} is stale: regenerate it with `arthrocut schemas --out schemas/shards`",
                 path.display()
             );
+        }
+    }
+
+    #[test]
+    fn docs_shards_md_lists_every_column_as_specified() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/shards.md");
+        let doc = std::fs::read_to_string(&path).unwrap();
+        for s in shard_schemas() {
+            assert!(doc.contains(&format!("## `{}`", s.family)), "{}", s.family);
+            for f in s.fields {
+                let row = format!(
+                    "| `{}` | `{}` | {} | {} | {} |",
+                    f.name,
+                    f.data_type,
+                    if f.nullable { "yes" } else { "no" },
+                    f.unit.as_deref().unwrap_or(""),
+                    f.meaning
+                );
+                assert!(
+                    doc.contains(&row),
+                    "docs/shards.md lacks or differs in: {row}"
+                );
+            }
         }
     }
 }

@@ -726,24 +726,4 @@ mod tests {
         names.dedup();
         assert_eq!(names.len(), s.fields.len());
     }
-
-    #[test]
-    fn docs_shards_md_lists_every_column_as_specified() {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/shards.md");
-        let doc = std::fs::read_to_string(&path).unwrap();
-        for f in timeline_spec().fields {
-            let row = format!(
-                "| `{}` | `{}` | {} | {} | {} |",
-                f.name,
-                f.data_type,
-                if f.nullable { "yes" } else { "no" },
-                f.unit.as_deref().unwrap_or(""),
-                f.meaning
-            );
-            assert!(
-                doc.contains(&row),
-                "docs/shards.md lacks or differs in: {row}"
-            );
-        }
-    }
 }

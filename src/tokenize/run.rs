@@ -39,6 +39,8 @@ pub struct ActionRow {
     pub t_ns: i64,
     /// Console log line.
     pub console_line: u64,
+    /// The command's verb (`MOVE`, `ALIGN`, `CUT`), also when it could not be binned.
+    pub primitive: &'static str,
     /// The binned action (`None` when a parameter is outside the registry).
     pub action: Option<Action>,
     /// The action's token text (empty when `action` is `None`).
@@ -217,6 +219,7 @@ pub fn tokenize_case(
             step,
             t_ns: e.t_ns,
             console_line: e.line,
+            primitive: cmd.verb(),
             action,
             text,
             out_of_range: oor,
