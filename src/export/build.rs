@@ -146,9 +146,48 @@ fn entry(root: &Path, family: &str, case_id: &str, version: u32, info: ShardInfo
     }
 }
 
+/// Removes temporary files (`.<name>.tmp-<pid>`) that a killed build left in `dataset`: only
+/// those whose writing process no longer runs (Linux `/proc`; elsewhere none are removed).
+pub fn sweep_temporaries(dataset: &Path) -> Result<usize> {
+    if !Path::new("/proc/self").exists() {
+        return Ok(0);
+    }
+    let mut removed = 0;
+    let mut dirs = vec![dataset.to_path_buf()];
+    while let Some(d) = dirs.pop() {
+        let Ok(entries) = std::fs::read_dir(&d) else {
+            continue;
+        };
+        for e in entries.flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                dirs.push(p);
+                continue;
+            }
+            let name = e.file_name().to_string_lossy().into_owned();
+            let Some(pid) = name
+                .starts_with('.')
+                .then(|| name.rsplit_once(".tmp-"))
+                .flatten()
+                .and_then(|(_, pid)| pid.parse::<u32>().ok())
+            else {
+                continue;
+            };
+            if !Path::new("/proc").join(pid.to_string()).exists() {
+                std::fs::remove_file(&p).at(&p)?;
+                removed += 1;
+            }
+        }
+    }
+    Ok(removed)
+}
+
 /// Builds one case into `dataset` (created if missing) and updates its manifest.
 pub fn build_case(case_dir: &Path, dataset: &Path) -> Result<BuildReport> {
     let mut times = StageTimes::default();
+    if dataset.exists() {
+        sweep_temporaries(dataset)?;
+    }
     let t = Instant::now();
     let case = Case::open(case_dir)?;
     let (preop, streams) = rayon::join(
