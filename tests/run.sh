@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The whole test suite, as README.md gives it: installs the independent Python readers
-# (pydicom, nibabel, mcap, rosbags, Pillow, jsonschema) into .venv, then runs cargo test.
+# (pydicom, nibabel, mcap, rosbags, Pillow, jsonschema, lark, pyarrow, polars, DuckDB) into
+# .venv, then runs cargo test.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ ! -x .venv/bin/python ]; then
