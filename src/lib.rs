@@ -2,13 +2,14 @@
 //! datasets for a vision-language-action policy.
 //!
 //! The stages point one way — [`ingest`] ← [`align`] ← [`tokenize`] ← [`export`] ← `cli` —
-//! over the small shared modules [`error`], [`time`] and [`geom`]. [`synth`] writes synthetic
+//! over the small shared modules [`error`], [`fsio`], [`time`] and [`geom`]. [`synth`] writes synthetic
 //! cases with known ground truth; no pipeline stage imports it.
 
 pub mod align;
 pub mod cli;
 pub mod error;
 pub mod export;
+pub mod fsio;
 pub mod geom;
 pub mod ingest;
 pub mod synth;

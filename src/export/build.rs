@@ -20,6 +20,7 @@ use serde::{Deserialize, Serialize};
 
 use super::parquet::{ParquetOptions, ShardInfo, write_shard};
 use crate::error::{Error, IoContext, Result};
+use crate::fsio::write_atomic;
 use crate::ingest::case_streams::{Case, read_streams};
 
 /// Version of the dataset layout and manifest format.
@@ -112,21 +113,6 @@ pub struct BuildReport {
     pub times: StageTimes,
     /// Token QA counts.
     pub qa: crate::tokenize::run::TokenQa,
-}
-
-/// Writes `bytes` to `path` atomically (temporary file in the same folder, then rename).
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let name = path
-        .file_name()
-        .and_then(|n| n.to_str())
-        .ok_or_else(|| Error::invalid(path, "not a file name"))?;
-    let tmp = path.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
-    let written = std::fs::write(&tmp, bytes).at(&tmp);
-    if let Err(e) = written {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(e);
-    }
-    std::fs::rename(&tmp, path).at(path)
 }
 
 fn entry(root: &Path, family: &str, case_id: &str, version: u32, info: ShardInfo) -> ShardEntry {

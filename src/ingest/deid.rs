@@ -30,6 +30,7 @@
 //! the `DICM` magic, not by name), writes each as `<new SeriesInstanceUID>/<new SOP Instance UID>.dcm` (input folder
 //! and file names can hold PHI, so neither is copied) through a temporary file and a rename, and reports skipped and refused files without stopping.
 
+use crate::fsio::write_atomic;
 use std::collections::HashMap;
 use std::ffi::OsString;
 use std::fmt;
@@ -1078,25 +1079,6 @@ fn resolved(path: &Path) -> std::io::Result<PathBuf> {
         }
     }
     Ok(out)
-}
-
-/// Writes `bytes` to `path` through a temporary file in the same folder and a rename.
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path.parent().unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).at(dir)?;
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
-    if let Err(e) = std::fs::write(&tmp, bytes) {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(Error::io(&tmp, e));
-    }
-    std::fs::rename(&tmp, path).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        Error::io(path, e)
-    })
 }
 
 #[cfg(test)]
