@@ -8,6 +8,7 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
+use arrow_array::Array as _;
 use common::*;
 
 fn build(case: &Path, out: &Path) -> Run {
@@ -158,4 +159,228 @@ fn every_shard_opens_in_pyarrow_polars_and_duckdb_as_the_manifest_says() {
     assert!(out.status.success(), "{text}");
     assert!(text.contains("check_dataset: 8 shards"), "{text}");
     assert!(text.contains(", 0 problems"), "{text}");
+}
+
+/// Rewrites shard `rel` of dataset `ds` through `edit` (keeping its file metadata) and updates
+/// the manifest's size and checksum, so only the edit itself is wrong.
+fn rewrite_shard(
+    ds: &Path,
+    rel: &str,
+    edit: impl FnOnce(arrow_array::RecordBatch) -> arrow_array::RecordBatch,
+) {
+    use arthrocut::export::parquet::{ParquetOptions, ShardMeta, read_shard_schema, write_shard};
+    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+    let path = ds.join(rel);
+    let footer = read_shard_schema(&path).unwrap();
+    let reader = ParquetRecordBatchReaderBuilder::try_new(std::fs::File::open(&path).unwrap())
+        .unwrap()
+        .build()
+        .unwrap();
+    let batches: Vec<_> = reader.map(|b| b.unwrap()).collect();
+    let schema = batches[0].schema();
+    let batch = arrow_select_concat(&schema, &batches);
+    let edited = edit(batch);
+    let kv = &footer.metadata;
+    let meta = ShardMeta {
+        family: kv["arthrocut.shard"].clone(),
+        schema_version: kv["arthrocut.schema_version"].parse().unwrap(),
+        registry_hash: kv["arthrocut.registry_hash"].clone(),
+        case_id: kv.get("arthrocut.case_id").cloned(),
+        extra: kv
+            .iter()
+            .filter(|(k, _)| {
+                k.starts_with("arthrocut.")
+                    && ![
+                        "arthrocut.shard",
+                        "arthrocut.schema_version",
+                        "arthrocut.registry_hash",
+                        "arthrocut.case_id",
+                        "arthrocut.version",
+                    ]
+                    .contains(&k.as_str())
+            })
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect(),
+    };
+    let info = write_shard(
+        &path,
+        &edited.schema(),
+        [Ok(edited)],
+        &meta,
+        &ParquetOptions::default(),
+    )
+    .unwrap();
+    let mpath = ds.join("manifest.json");
+    let mut m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&mpath).unwrap()).unwrap();
+    for s in m["shards"].as_array_mut().unwrap() {
+        if s["path"] == rel {
+            s["bytes"] = info.bytes.into();
+            s["blake3"] = info.blake3.clone().into();
+        }
+    }
+    std::fs::write(&mpath, serde_json::to_string_pretty(&m).unwrap()).unwrap();
+}
+
+fn arrow_select_concat(
+    schema: &arrow_schema::SchemaRef,
+    batches: &[arrow_array::RecordBatch],
+) -> arrow_array::RecordBatch {
+    // Row groups of the test shards are small: concatenate column by column.
+    let columns = (0..schema.fields().len())
+        .map(|i| {
+            let parts: Vec<&dyn arrow_array::Array> =
+                batches.iter().map(|b| b.column(i).as_ref()).collect();
+            concat(&parts)
+        })
+        .collect();
+    arrow_array::RecordBatch::try_new(schema.clone(), columns).unwrap()
+}
+
+fn concat(parts: &[&dyn arrow_array::Array]) -> arrow_array::ArrayRef {
+    let data: Vec<arrow_data::ArrayData> = parts.iter().map(|a| a.to_data()).collect();
+    let refs: Vec<&arrow_data::ArrayData> = data.iter().collect();
+    let total = refs.iter().map(|d| d.len()).sum();
+    let mut m = arrow_data::transform::MutableArrayData::new(refs.clone(), true, total);
+    for (i, d) in refs.iter().enumerate() {
+        m.try_extend(i, 0, d.len()).unwrap();
+    }
+    arrow_array::make_array(m.freeze())
+}
+
+fn validate(ds: &Path) -> Run {
+    arthrocut(&["validate", ds.to_str().unwrap()])
+}
+
+#[test]
+fn validate_detects_corruption_drift_bad_images_and_grammar_invalid_targets() {
+    use std::sync::Arc;
+    let dir = tempdir();
+    let clean = dir.path().join("clean");
+    assert!(build(&fixture(), &clean).ok);
+    let ok = validate(&clean);
+    assert!(ok.ok, "{}{}", ok.stdout, ok.stderr);
+    assert!(
+        ok.stdout
+            .contains("25 actions through the grammar, 32 images decoded, 0 problems"),
+        "{}",
+        ok.stdout
+    );
+    let id = "AC-B3B6369F";
+    let fresh = |name: &str| {
+        let d = dir.path().join(name);
+        copy_dir(&clean, &d);
+        d
+    };
+
+    // A corrupted shard: one byte flipped in the middle.
+    let ds = fresh("corrupt");
+    let p = ds.join(format!("shards/timeline/{id}.parquet"));
+    let mut bytes = std::fs::read(&p).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0x5a;
+    std::fs::write(&p, &bytes).unwrap();
+    let r = validate(&ds);
+    assert!(!r.ok);
+    assert!(
+        r.stdout
+            .contains(&format!("shards/timeline/{id}.parquet: BLAKE3")),
+        "{}",
+        r.stdout
+    );
+
+    // A missing shard file.
+    let ds = fresh("missing");
+    std::fs::remove_file(ds.join(format!("shards/tast/{id}.parquet"))).unwrap();
+    let r = validate(&ds);
+    assert!(!r.ok);
+    assert!(
+        r.stdout.contains("listed in manifest.json but unreadable"),
+        "{}",
+        r.stdout
+    );
+
+    // Schema drift: the tast shard loses its `tokens` column.
+    let ds = fresh("drift");
+    rewrite_shard(&ds, &format!("shards/tast/{id}.parquet"), |b| {
+        let keep: Vec<usize> = (0..b.num_columns())
+            .filter(|&i| b.schema().field(i).name() != "tokens")
+            .collect();
+        b.project(&keep).unwrap()
+    });
+    let r = validate(&ds);
+    assert!(!r.ok);
+    assert!(
+        r.stdout.contains("schema drift") && r.stdout.contains("tokens"),
+        "{}",
+        r.stdout
+    );
+
+    // A PIT image that no longer decodes.
+    let ds = fresh("image");
+    rewrite_shard(&ds, &format!("shards/pit/{id}.parquet"), |b| {
+        let i = b.schema().index_of("png").unwrap();
+        let png = b
+            .column(i)
+            .as_any()
+            .downcast_ref::<arrow_array::BinaryArray>()
+            .unwrap();
+        let cut: Vec<&[u8]> = (0..png.len())
+            .map(|k| {
+                if k == 3 {
+                    &png.value(k)[..20]
+                } else {
+                    png.value(k)
+                }
+            })
+            .collect();
+        let mut cols = b.columns().to_vec();
+        cols[i] = Arc::new(arrow_array::BinaryArray::from(cut));
+        arrow_array::RecordBatch::try_new(b.schema(), cols).unwrap()
+    });
+    let r = validate(&ds);
+    assert!(!r.ok);
+    assert!(
+        r.stdout.contains("row 3: image does not decode"),
+        "{}",
+        r.stdout
+    );
+
+    // A grammar-invalid target: a CUT whose block starts with no alignment.
+    let ds = fresh("grammar");
+    rewrite_shard(&ds, &format!("shards/agt/{id}.parquet"), |b| {
+        let i = b.schema().index_of("grammar_root").unwrap();
+        let t = b.schema().index_of("text").unwrap();
+        let text = b
+            .column(t)
+            .as_any()
+            .downcast_ref::<arrow_array::StringArray>()
+            .unwrap();
+        let roots = b
+            .column(i)
+            .as_any()
+            .downcast_ref::<arrow_array::StringArray>()
+            .unwrap();
+        let edited: Vec<String> = (0..roots.len())
+            .map(|k| {
+                if text.value(k).starts_with("<CUT>") {
+                    "root".to_string()
+                } else {
+                    roots.value(k).to_string()
+                }
+            })
+            .collect();
+        let mut cols = b.columns().to_vec();
+        cols[i] = Arc::new(arrow_array::StringArray::from(edited));
+        arrow_array::RecordBatch::try_new(b.schema(), cols).unwrap()
+    });
+    let r = validate(&ds);
+    assert!(!r.ok);
+    assert!(
+        r.stdout
+            .contains("is not accepted by the AGT grammar from root"),
+        "{}",
+        r.stdout
+    );
+    assert!(r.stderr.contains("problems"), "{}", r.stderr);
 }

@@ -132,6 +132,15 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Check a dataset: checksums, shard schemas, file metadata, every action against the
+    /// grammar, every PIT image, the manifest. Exit status 1 when anything is wrong.
+    Validate {
+        /// Dataset folder.
+        dataset: PathBuf,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Measure reader throughput on a case (use a `bench` profile case).
     Bench {
         /// Case folder.
@@ -268,6 +277,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Demo { dir } => demo(dir),
         Command::Tokenize { case, out } => tokenize(&case, &out),
         Command::Build { case, out, json } => build(&case, &out, json),
+        Command::Validate { dataset, json } => validate(&dataset, json),
         Command::Schemas { out } => {
             for p in crate::export::schema::write_shard_schemas(&out)? {
                 println!("{}", p.display());
@@ -374,11 +384,43 @@ fn demo(dir: PathBuf) -> anyhow::Result<()> {
     }
     println!("\nbuild (ingest → align → tokenize → export):");
     build(&case, &dataset, false)?;
+    println!("\nvalidate:");
+    validate(&dataset, false)?;
     println!(
         "\nthe case is at {}, its dataset at {} (manifest.json lists every shard)",
         case.display(),
         dataset.display()
     );
+    Ok(())
+}
+
+fn validate(dataset: &std::path::Path, json: bool) -> anyhow::Result<()> {
+    let r = crate::export::validate::validate_dataset(dataset)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+    } else {
+        for p in &r.problems {
+            println!("  {}: {}", p.path, p.message);
+        }
+        println!(
+            "  {}: {} shards, {} rows, {} actions through the grammar, {} images decoded, {} problems",
+            dataset.display(),
+            r.shards,
+            r.rows,
+            r.actions,
+            r.images,
+            r.problems.len()
+        );
+    }
+    if !r.problems.is_empty() {
+        anyhow::bail!(
+            "{}: {} problems (first: {}: {})",
+            dataset.display(),
+            r.problems.len(),
+            r.problems[0].path,
+            r.problems[0].message
+        );
+    }
     Ok(())
 }
 

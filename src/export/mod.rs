@@ -8,3 +8,4 @@ pub mod parquet;
 pub mod schema;
 pub mod timeline_shard;
 pub mod token_shards;
+pub mod validate;

@@ -1,0 +1,276 @@
+//! `arthrocut validate`: checks a dataset folder against its manifest and the shard schemas
+//! (`schemas/shards/`, compiled in): every listed file exists with its size and BLAKE3, every
+//! shard's columns, types, nullability, units and file metadata match its family's schema,
+//! every action text parses and is accepted by the AGT grammar from its start rule, every PIT
+//! image decodes to its stated size, and no shard file is left out of the manifest.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::fs::File;
+use std::path::Path;
+
+use arrow_array::{Array, BinaryArray, Int32Array, RecordBatch, StringArray};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use serde::Serialize;
+
+use super::build::{DATASET_VERSION, Manifest, ShardEntry};
+use super::parquet::{KEY_CASE_ID, KEY_SHARD, read_shard_schema};
+use super::schema::{ShardSchema, check, shard_schemas};
+use crate::error::Result;
+use crate::tokenize::grammar::{StartState, accepts};
+
+/// One problem found, with the file it is in.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct Problem {
+    /// Path relative to the dataset root.
+    pub path: String,
+    /// What is wrong (names the column, row or key).
+    pub message: String,
+}
+
+/// What `validate` checked and found.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct ValidateReport {
+    /// Shards checked.
+    pub shards: usize,
+    /// Rows over all shards.
+    pub rows: u64,
+    /// Action texts checked against the grammar.
+    pub actions: usize,
+    /// PIT images decoded.
+    pub images: usize,
+    /// Everything wrong; empty for a valid dataset.
+    pub problems: Vec<Problem>,
+}
+
+fn read_all(path: &Path) -> std::result::Result<Vec<RecordBatch>, String> {
+    let file = File::open(path).map_err(|e| e.to_string())?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+        .and_then(|b| b.build())
+        .map_err(|e| e.to_string())?;
+    reader
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .map_err(|e| e.to_string())
+}
+
+fn column<'a, T: 'static>(b: &'a RecordBatch, name: &str) -> Option<&'a T> {
+    b.column_by_name(name)?.as_any().downcast_ref::<T>()
+}
+
+/// Checks the dataset at `dataset`.
+pub fn validate_dataset(dataset: &Path) -> Result<ValidateReport> {
+    let manifest = Manifest::read(dataset)?;
+    let mut r = ValidateReport::default();
+    let mut bad = |path: &str, message: String| {
+        r.problems.push(Problem {
+            path: path.into(),
+            message,
+        })
+    };
+    if manifest.dataset_version != DATASET_VERSION {
+        bad(
+            "manifest.json",
+            format!(
+                "dataset_version {} is not {DATASET_VERSION}",
+                manifest.dataset_version
+            ),
+        );
+    }
+    let registry = crate::tokenize::registry::registry_doc();
+    if manifest.registry_hash != registry.hash {
+        bad(
+            "manifest.json",
+            format!(
+                "registry_hash {} is not this arthrocut's {} (grammar checks use the current registry)",
+                manifest.registry_hash, registry.hash
+            ),
+        );
+    }
+    for (id, rel) in &manifest.cases {
+        let p = dataset.join(rel);
+        match std::fs::read_to_string(&p) {
+            Ok(t) => {
+                if serde_json::from_str::<serde_json::Value>(&t).is_err() {
+                    bad(rel, format!("the case record of {id} is not JSON"));
+                }
+            }
+            Err(e) => bad(rel, format!("the case record of {id} is unreadable: {e}")),
+        }
+    }
+    let specs: BTreeMap<String, ShardSchema> = shard_schemas()
+        .into_iter()
+        .map(|s| (s.family.clone(), s))
+        .collect();
+    let listed: BTreeSet<&str> = manifest.shards.iter().map(|s| s.path.as_str()).collect();
+    let mut problems = Vec::new();
+    for s in &manifest.shards {
+        let mut found = check_shard(dataset, s, &specs, &mut r.actions, &mut r.images);
+        problems.append(&mut found);
+        r.shards += 1;
+        r.rows += s.rows;
+    }
+    r.problems.append(&mut problems);
+    // Shard files the manifest does not list.
+    if let Ok(families) = std::fs::read_dir(dataset.join("shards")) {
+        for fam in families.flatten() {
+            for f in std::fs::read_dir(fam.path())
+                .into_iter()
+                .flatten()
+                .flatten()
+            {
+                let name = f.file_name().to_string_lossy().into_owned();
+                let rel = format!("shards/{}/{name}", fam.file_name().to_string_lossy());
+                if name.ends_with(".parquet") && !listed.contains(rel.as_str()) {
+                    r.problems.push(Problem {
+                        path: rel,
+                        message: "shard file not listed in manifest.json".into(),
+                    });
+                }
+            }
+        }
+    }
+    Ok(r)
+}
+
+fn check_shard(
+    dataset: &Path,
+    s: &ShardEntry,
+    specs: &BTreeMap<String, ShardSchema>,
+    actions: &mut usize,
+    images: &mut usize,
+) -> Vec<Problem> {
+    let mut out = Vec::new();
+    macro_rules! bad {
+        ($m:expr) => {
+            out.push(Problem {
+                path: s.path.clone(),
+                message: $m,
+            })
+        };
+    }
+    let path = dataset.join(&s.path);
+    let bytes = match std::fs::read(&path) {
+        Ok(b) => b,
+        Err(e) => {
+            bad!(format!("listed in manifest.json but unreadable: {e}"));
+            return out;
+        }
+    };
+    if bytes.len() as u64 != s.bytes {
+        bad!(format!(
+            "{} bytes, manifest.json says {}",
+            bytes.len(),
+            s.bytes
+        ));
+    }
+    let hash = blake3::hash(&bytes).to_hex().to_string();
+    if hash != s.blake3 {
+        bad!(format!(
+            "BLAKE3 {hash} differs from manifest.json's {} (corrupted or replaced)",
+            s.blake3
+        ));
+    }
+    let Some(spec) = specs.get(&s.family) else {
+        bad!(format!("unknown shard family {:?}", s.family));
+        return out;
+    };
+    let footer = match read_shard_schema(&path) {
+        Ok(f) => f,
+        Err(e) => {
+            bad!(e.to_string());
+            return out;
+        }
+    };
+    for p in check(&footer.schema, &footer.metadata, spec) {
+        bad!(format!("schema drift: {p}"));
+    }
+    if footer.rows != s.rows {
+        bad!(format!(
+            "{} rows, manifest.json says {}",
+            footer.rows, s.rows
+        ));
+    }
+    for (key, want) in [(KEY_SHARD, &s.family), (KEY_CASE_ID, &s.case_id)] {
+        if footer.metadata.get(key) != Some(want) {
+            bad!(format!(
+                "file metadata {key} = {:?}, manifest.json says {want:?}",
+                footer.metadata.get(key)
+            ));
+        }
+    }
+    if !matches!(s.family.as_str(), "agt" | "pit") || !out.is_empty() {
+        return out;
+    }
+    let batches = match read_all(&path) {
+        Ok(b) => b,
+        Err(e) => {
+            bad!(format!("unreadable rows: {e}"));
+            return out;
+        }
+    };
+    let mut row = 0usize;
+    for b in &batches {
+        if s.family == "agt" {
+            let (Some(text), Some(root)) = (
+                column::<StringArray>(b, "text"),
+                column::<StringArray>(b, "grammar_root"),
+            ) else {
+                bad!("agt shard without text/grammar_root columns".into());
+                return out;
+            };
+            for i in 0..b.num_rows() {
+                if text.is_null(i) {
+                    continue;
+                }
+                *actions += 1;
+                let Some(start) = StartState::from_rule_name(root.value(i)) else {
+                    bad!(format!(
+                        "row {}: unknown grammar root {:?}",
+                        row + i,
+                        root.value(i)
+                    ));
+                    continue;
+                };
+                let block = format!("<AGT>{}</AGT>", text.value(i));
+                if let Err(e) = accepts(start, &block) {
+                    bad!(format!(
+                        "row {}: action {} is not accepted by the AGT grammar from {}: {e}",
+                        row + i,
+                        text.value(i),
+                        root.value(i)
+                    ));
+                }
+            }
+        } else {
+            let (Some(png), Some(w), Some(h)) = (
+                column::<BinaryArray>(b, "png"),
+                column::<Int32Array>(b, "width"),
+                column::<Int32Array>(b, "height"),
+            ) else {
+                bad!("pit shard without png/width/height columns".into());
+                return out;
+            };
+            for i in 0..b.num_rows() {
+                *images += 1;
+                let dec = png::Decoder::new(std::io::Cursor::new(png.value(i)));
+                match dec.read_info() {
+                    Ok(reader) => {
+                        let info = reader.info();
+                        if (info.width as i32, info.height as i32) != (w.value(i), h.value(i)) {
+                            bad!(format!(
+                                "row {}: PNG is {}×{}, the row says {}×{}",
+                                row + i,
+                                info.width,
+                                info.height,
+                                w.value(i),
+                                h.value(i)
+                            ));
+                        }
+                    }
+                    Err(e) => bad!(format!("row {}: image does not decode: {e}", row + i)),
+                }
+            }
+        }
+        row += b.num_rows();
+    }
+    out
+}
