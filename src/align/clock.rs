@@ -8,7 +8,7 @@
 //! |---|---|---|---|
 //! | console | — | it *is* the reference clock | identity |
 //! | tracker | console `sync` events naming an NDI frame | logged ≥ `tracker_sync_min_delay_ns` after the frame's `Time [sec]` | lower envelope |
-//! | robot | console `sync` commands ↔ digital-output edges in the RTDE log | the edge shows in the first row at or after command + [min, max] delay | posterior mean over the feasible set, else upper envelope |
+//! | robot | console `sync` commands ↔ digital-output edges in the RTDE log; skew also from the MCAP joint states' `log_time` against `header.stamp` | the edge shows in the first row at or after command + [min, max] delay; a message arrives after its stamp | posterior mean over the feasible set (with the arrivals' lower-envelope skew as a prior), else upper envelope |
 //! | robot_mcap | `header.stamp` is the controller clock | same clock as the RTDE log | copied from `robot` |
 //! | camera | `hw_timestamp` paired with `arrival_unix_ns` | arrival ≥ capture + `camera_min_arrival_delay_ns` | lower envelope |
 //!
@@ -90,6 +90,9 @@ pub enum Evidence {
     TrackerSyncs,
     /// Console digital-output commands matched to output edges in the robot log.
     RobotOutputSyncs,
+    /// Those output syncs (the offset) combined with the MCAP joint states' `log_time`
+    /// arrivals against their `header.stamp` (the skew, from their lower envelope).
+    RobotOutputSyncsAndArrivals,
     /// Device timestamps paired with host arrival times (RGB-D `frames.csv`).
     ArrivalTimes,
     /// Another stream's fit, because both are stamped by the same clock.
@@ -782,6 +785,20 @@ pub struct OutputEdge {
 /// integrated on a grid over the feasible polygon (flat prior). Uncertainties are the
 /// posterior standard deviations. `dmax > dmin` is required.
 pub fn fit_output_edges(edges: &[OutputEdge], dmin: i64, dmax: i64) -> Result<LineFit, FitError> {
+    fit_output_edges_with_skew_prior(edges, dmin, dmax, None)
+}
+
+/// [`fit_output_edges`] with an independent Gaussian measurement of the skew
+/// `(mean_ppm, sd_ppm)` multiplied into the posterior (e.g. from the lower envelope of the
+/// MCAP arrival times, which pins the rate far better than ~30 edges but not the offset:
+/// its transport delay is not bounded by the case format). The grid is restricted to
+/// `mean ± 6 sd` of the skew, so a measurement the edges exclude is [`FitError::Infeasible`].
+pub fn fit_output_edges_with_skew_prior(
+    edges: &[OutputEdge],
+    dmin: i64,
+    dmax: i64,
+    skew_prior_ppm: Option<(f64, f64)>,
+) -> Result<LineFit, FitError> {
     check_len(&edges.iter().map(|e| (e.row_ns, 0)).collect::<Vec<_>>(), 2)?;
     let lower: Vec<(i64, i64)> = edges
         .iter()
@@ -793,7 +810,16 @@ pub fn fit_output_edges(edges: &[OutputEdge], dmin: i64, dmax: i64) -> Result<Li
         .collect();
     let all: Vec<(i64, i64)> = lower.iter().chain(&upper).copied().collect();
     let f = Frame::of(&all);
-    let poly = feasible_polygon(&f, &lower, &upper)?;
+    let mut poly = feasible_polygon(&f, &lower, &upper)?;
+    // Skew prior in ns/s: (mean, sd), the polygon cut to the ±6 sd strip.
+    let prior = skew_prior_ppm.map(|(m, sd)| (m * 1e3, (sd * 1e3).max(1e-3)));
+    if let Some((mb, sb)) = prior {
+        poly = clip(&poly, 0.0, 1.0, mb + 6.0 * sb);
+        poly = clip(&poly, 0.0, -1.0, -(mb - 6.0 * sb));
+        if poly.len() < 3 {
+            return Err(FitError::Infeasible);
+        }
+    }
     let a = (dmax - dmin) as f64;
     if a <= 0.0 {
         return Err(FitError::Infeasible);
@@ -818,7 +844,7 @@ pub fn fit_output_edges(edges: &[OutputEdge], dmin: i64, dmax: i64) -> Result<Li
         let c = c_lo + (c_hi - c_lo) * (i as f64 + 0.5) / G as f64;
         for j in 0..G {
             let b = b_lo + (b_hi - b_lo) * (j as f64 + 0.5) / G as f64;
-            let mut ll = 0.0;
+            let mut ll = prior.map_or(0.0, |(mb, sb)| -0.5 * ((b - mb) / sb).powi(2));
             for &(u, y, p) in &obs {
                 let x = c + b * u - y;
                 let d = x.min(a).min(p).min(a + p - x);
@@ -925,15 +951,22 @@ pub fn fit_clocks_with(
         case.manifest.clock.tracker_frame_rate_hz,
         opts,
     )?);
+    let arrivals = robot_arrivals(streams, case);
     let robot = match &streams.robot {
-        Some(r) => Some(fit_robot(r, &streams.console, "robot", opts)?),
+        Some(r) => Some(fit_robot(r, &streams.console, "robot", &arrivals, opts)?),
         None => None,
     };
     if let Some(r) = &robot {
         fits.push(r.clone());
     }
     if let Some(m) = &streams.robot_mcap {
-        fits.push(fit_robot_mcap(m, robot.as_ref(), &streams.console, opts)?);
+        fits.push(fit_robot_mcap(
+            m,
+            robot.as_ref(),
+            &streams.console,
+            &arrivals,
+            opts,
+        )?);
     }
     if let Some((index, _)) = &streams.rgbd {
         fits.push(fit_camera(index, opts)?);
@@ -943,6 +976,88 @@ pub fn fit_clocks_with(
         options: opts.clone(),
         fits,
     })
+}
+
+/// Host arrivals of the robot's controller-clock samples: `(header.stamp, log_time)` of every
+/// joint-state message of the case's MCAP, when it is stamped with `header.stamp` (the
+/// controller clock, the same as the RTDE log's). `Err` holds why there are none, for the
+/// notes; reading problems never fail the fit (the MCAP stream was read already).
+fn robot_arrivals(streams: &Streams, case: &Case) -> std::result::Result<Vec<(i64, i64)>, String> {
+    let m = &case.manifest;
+    let (Some(mcap), Some(rel), Some(topics)) = (&streams.robot_mcap, &m.files.robot_mcap, &m.mcap)
+    else {
+        return Err("no MCAP robot log".into());
+    };
+    if mcap.time_source != Some(TimeSource::HeaderStamp) {
+        return Err("the MCAP robot log is not stamped with header.stamp".into());
+    }
+    mcap_arrivals(&case.path(rel), &topics.joint_states)
+}
+
+/// `(header.stamp, log_time)` of the CDR messages on `topic` of the MCAP file `path`: the
+/// stamp is the first field of a stamped ROS 2 message (after the 4-byte encapsulation
+/// header, `int32 sec` then `uint32 nanosec`).
+fn mcap_arrivals(path: &Path, topic: &str) -> std::result::Result<Vec<(i64, i64)>, String> {
+    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let stream =
+        mcap::MessageStream::new(&bytes).map_err(|e| format!("{}: {e}", path.display()))?;
+    let mut out = Vec::new();
+    for m in stream {
+        let m = m.map_err(|e| format!("{}: {e}", path.display()))?;
+        if m.channel.topic != topic || m.channel.message_encoding != "cdr" {
+            continue;
+        }
+        let d = &m.data[..];
+        let be = match d {
+            [0x00, 0x01, _, _, ..] => false,
+            [0x00, 0x00, _, _, ..] => true,
+            _ => continue,
+        };
+        let Some(w) = d.get(4..12) else { continue };
+        let (s, n) = ([w[0], w[1], w[2], w[3]], [w[4], w[5], w[6], w[7]]);
+        let (sec, nsec) = if be {
+            (i32::from_be_bytes(s), u32::from_be_bytes(n))
+        } else {
+            (i32::from_le_bytes(s), u32::from_le_bytes(n))
+        };
+        let stamp = sec as i64 * NS_PER_S + nsec as i64;
+        let Ok(log_time) = i64::try_from(m.log_time) else {
+            continue;
+        };
+        if stamp != 0 {
+            out.push((stamp, log_time));
+        }
+    }
+    Ok(out)
+}
+
+/// The skew measured by the lower envelope of robot arrivals `(stamp, log_time)` over the
+/// device range `over` of the sync evidence: `(mean ppm, sd ppm, note)`; the reason as `Err`
+/// when there are too few arrivals or they do not cover the sync evidence.
+fn arrival_skew(
+    arrivals: &[(i64, i64)],
+    over: [i64; 2],
+    opts: &ClockFitOptions,
+) -> std::result::Result<(f64, f64, String), String> {
+    if arrivals.len() < opts.min_pairs.max(3) {
+        return Err(format!("{} MCAP arrivals", arrivals.len()));
+    }
+    let s = span(arrivals);
+    let overlap = s[1].min(over[1]) - s[0].max(over[0]);
+    if overlap < (over[1] - over[0]) / 2 {
+        return Err("the MCAP arrivals cover less than half of the sync evidence".into());
+    }
+    let f = fit_lower_envelope(arrivals, opts.gate_mads).map_err(|e| e.to_string())?;
+    // Floor: a transport delay whose minimum drifts by ~1.5 µs over a 150 s case.
+    let sd = f.skew_uncertainty_ppm.max(0.01);
+    Ok((
+        f.model.skew_ppm,
+        sd,
+        format!(
+            "skew from the lower envelope of {}/{} MCAP joint-state arrivals (log_time against header.stamp): {:+.3} ± {sd:.3} ppm; offset from the output syncs",
+            f.inliers, f.pairs, f.model.skew_ppm
+        ),
+    ))
 }
 
 fn fit_err(path: &Path, stream: &str, e: FitError, what: &str) -> Error {
@@ -1303,12 +1418,20 @@ fn match_output_syncs(robot: &RobotStream, console: &ConsoleLog) -> Result<Outpu
 ///
 /// The evidence is thin: at 500 Hz with 5 s syncs a 150 s case gives ~30 edges, each
 /// placing the clock only within delay spread + one period (3.2 ms), so the skew is known
-/// to ~3 ppm rms (simulated); the MCAP `log_time` of every sample would pin it far better,
-/// but [`RobotStream`] does not carry it.
+/// to ~3 ppm rms (simulated) and exceeds 5 ppm on some cases (6.0 ppm on `small` seed 8).
+/// So when the case has an MCAP robot log stamped with `header.stamp` (the same controller
+/// clock), its joint-state messages' host `log_time` against their stamp is a second,
+/// dense evidence (~75 000 arrivals, each late by a positive transport delay): the lower
+/// envelope of those arrivals measures the skew to ~0.001 ppm, and that measurement
+/// enters the output-edge posterior as a Gaussian prior on the skew
+/// ([`fit_output_edges_with_skew_prior`]), so the output syncs still set the offset (the
+/// transport delay's minimum is not bounded by the case format, the output delay is). An
+/// arrival skew the edges exclude is noted and not used.
 fn fit_robot(
     robot: &RobotStream,
     console: &ConsoleLog,
     stream: &str,
+    arrivals: &std::result::Result<Vec<(i64, i64)>, String>,
     opts: &ClockFitOptions,
 ) -> Result<ClockFit> {
     let path = robot.source.as_path();
@@ -1333,6 +1456,19 @@ fn fit_robot(
     let dmin = opts.robot_output_min_delay_ns;
     let mut notes = syncs.notes.clone();
     let mut fit = None;
+    let evidence_span = span(&m.iter().map(|p| (p.0, 0)).collect::<Vec<_>>());
+    let skew_prior = match arrivals
+        .as_ref()
+        .map_err(|e| e.clone())
+        .and_then(|a| arrival_skew(a, evidence_span, opts))
+    {
+        Ok((mean, sd, note)) => Some((mean, sd, note)),
+        Err(why) => {
+            notes.push(format!("skew from the output syncs alone ({why})"));
+            None
+        }
+    };
+    let mut evidence = Evidence::RobotOutputSyncs;
     if let Some(dmax) = opts.robot_output_max_delay_ns {
         // Gate on the bracket midpoints (symmetric error: delay spread and one period).
         let mids: Vec<(i64, i64)> = m
@@ -1358,7 +1494,24 @@ fn fit_robot(
                 command_ref_ns: m[i].2,
             })
             .collect();
-        match fit_output_edges(&edges, dmin, dmax) {
+        let mut combined = None;
+        if let Some((mean, sd, note)) = &skew_prior {
+            match fit_output_edges_with_skew_prior(&edges, dmin, dmax, Some((*mean, *sd))) {
+                Ok(f) => combined = Some((f, note.clone())),
+                Err(e) => notes.push(format!(
+                    "the MCAP arrival skew {mean:+.3} ± {sd:.3} ppm contradicts the output syncs ({e}): not used"
+                )),
+            }
+        }
+        let got = match combined {
+            Some((f, note)) => {
+                notes.push(note);
+                evidence = Evidence::RobotOutputSyncsAndArrivals;
+                Ok(f)
+            }
+            None => fit_output_edges(&edges, dmin, dmax),
+        };
+        match got {
             Ok(mut f) if keep.len() >= opts.min_pairs => {
                 f.pairs = 2 * m.len();
                 fit = Some((f, FitMethod::OutputEdgePosterior, Some(dmax)));
@@ -1385,10 +1538,10 @@ fn fit_robot(
         }
     };
     let (f, method, dmax) = fit;
-    let mut out = ClockFit::new(stream, Evidence::RobotOutputSyncs, method, &f);
+    let mut out = ClockFit::new(stream, evidence, method, &f);
     out.assumed_min_delay_ns = dmin;
     out.assumed_max_delay_ns = dmax;
-    out.device_span_ns = span(&m.iter().map(|p| (p.0, 0)).collect::<Vec<_>>());
+    out.device_span_ns = evidence_span;
     out.notes = notes;
     Ok(out)
 }
@@ -1400,6 +1553,7 @@ fn fit_robot_mcap(
     mcap: &RobotStream,
     robot: Option<&ClockFit>,
     console: &ConsoleLog,
+    arrivals: &std::result::Result<Vec<(i64, i64)>, String>,
     opts: &ClockFitOptions,
 ) -> Result<ClockFit> {
     let span_of = |r: &RobotStream| {
@@ -1453,7 +1607,7 @@ fn fit_robot_mcap(
             ];
             Ok(f)
         }
-        (_, None) => fit_robot(mcap, console, "robot_mcap", opts),
+        (_, None) => fit_robot(mcap, console, "robot_mcap", arrivals, opts),
     }
 }
 
@@ -1713,6 +1867,55 @@ mod tests {
         );
         // Lower bounds alone do not bound the model.
         assert_eq!(fit_feasible_set(&lower, &[]), Err(FitError::Unbounded));
+    }
+
+    #[test]
+    fn a_skew_measurement_sharpens_the_output_edge_posterior() {
+        // 30 edges over 150 s leave the skew at a few ppm; a measured skew (as from MCAP
+        // arrivals) sharpens it, while the edges still set the offset.
+        let truth = truth_model(-12.0);
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        let period = 2_000_000i64;
+        let edges: Vec<OutputEdge> = (0..30)
+            .map(|i| {
+                let cmd = T_REF0 + i * 5 * NS_PER_S + rng.random_range(-50_000_000..50_000_000);
+                let applied = truth.to_device(cmd + rng.random_range(600_000..1_800_000));
+                let row = T_DEV0 + (applied - T_DEV0 + period - 1).div_euclid(period) * period;
+                OutputEdge {
+                    row_ns: row,
+                    row_before_ns: row - period,
+                    command_ref_ns: cmd,
+                }
+            })
+            .collect();
+        let mid = T_DEV0 + 75 * NS_PER_S;
+        let alone = fit_output_edges(&edges, 600_000, 1_800_000).unwrap();
+        let with = fit_output_edges_with_skew_prior(
+            &edges,
+            600_000,
+            1_800_000,
+            Some((truth.skew_ppm + 0.002, 0.01)),
+        )
+        .unwrap();
+        let (ae, ask) = errors(&alone.model, &truth, mid);
+        let (we, wsk) = errors(&with.model, &truth, mid);
+        println!(
+            "edges alone {ae} ns {ask:.3} ppm ±{:.2}; with the skew {we} ns {wsk:.4} ppm ±{:.3}",
+            alone.skew_uncertainty_ppm, with.skew_uncertainty_ppm
+        );
+        assert!(wsk.abs() < 0.05, "{wsk}");
+        assert!(with.skew_uncertainty_ppm < 0.02 && alone.skew_uncertainty_ppm > 0.5);
+        assert!(we.abs() < 300_000 && (we.abs() as f64) < 3.0 * with.offset_uncertainty_ns);
+        // A skew the edges exclude is refused, not averaged in.
+        assert_eq!(
+            fit_output_edges_with_skew_prior(
+                &edges,
+                600_000,
+                1_800_000,
+                Some((truth.skew_ppm + 200.0, 0.01))
+            ),
+            Err(FitError::Infeasible)
+        );
     }
 
     #[test]
