@@ -951,7 +951,7 @@ pub fn fit_clocks_with(
         case.manifest.clock.tracker_frame_rate_hz,
         opts,
     )?);
-    let arrivals = robot_arrivals(streams, case);
+    let arrivals = robot_arrivals(streams);
     let robot = match &streams.robot {
         Some(r) => Some(fit_robot(r, &streams.console, "robot", &arrivals, opts)?),
         None => None,
@@ -979,61 +979,49 @@ pub fn fit_clocks_with(
 }
 
 /// Host arrivals of the robot's controller-clock samples: `(header.stamp, log_time)` of every
-/// joint-state message of the case's MCAP, when it is stamped with `header.stamp` (the
-/// controller clock, the same as the RTDE log's). `Err` holds why there are none, for the
-/// notes; reading problems never fail the fit (the MCAP stream was read already).
-fn robot_arrivals(streams: &Streams, case: &Case) -> std::result::Result<Vec<(i64, i64)>, String> {
-    let m = &case.manifest;
-    let (Some(mcap), Some(rel), Some(topics)) = (&streams.robot_mcap, &m.files.robot_mcap, &m.mcap)
-    else {
+/// joint-state message of the case's MCAP robot log, when it is stamped with `header.stamp`
+/// (the controller clock, the same as the RTDE log's); the MCAP reader keeps them beside the
+/// stamps. `Err` holds why there are none, for the notes.
+fn robot_arrivals(streams: &Streams) -> std::result::Result<Vec<(i64, i64)>, String> {
+    let Some(mcap) = &streams.robot_mcap else {
         return Err("no MCAP robot log".into());
     };
-    if mcap.time_source != Some(TimeSource::HeaderStamp) {
+    if mcap.time_source != Some(TimeSource::HeaderStamp) || mcap.arrival_ns.is_empty() {
         return Err("the MCAP robot log is not stamped with header.stamp".into());
     }
-    mcap_arrivals(&case.path(rel), &topics.joint_states)
-}
-
-/// `(header.stamp, log_time)` of the CDR messages on `topic` of the MCAP file `path`: the
-/// stamp is the first field of a stamped ROS 2 message (after the 4-byte encapsulation
-/// header, `int32 sec` then `uint32 nanosec`).
-fn mcap_arrivals(path: &Path, topic: &str) -> std::result::Result<Vec<(i64, i64)>, String> {
-    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let stream =
-        mcap::MessageStream::new(&bytes).map_err(|e| format!("{}: {e}", path.display()))?;
-    let mut out = Vec::new();
-    for m in stream {
-        let m = m.map_err(|e| format!("{}: {e}", path.display()))?;
-        if m.channel.topic != topic || m.channel.message_encoding != "cdr" {
-            continue;
-        }
-        let d = &m.data[..];
-        let be = match d {
-            [0x00, 0x01, _, _, ..] => false,
-            [0x00, 0x00, _, _, ..] => true,
-            _ => continue,
-        };
-        let Some(w) = d.get(4..12) else { continue };
-        let (s, n) = ([w[0], w[1], w[2], w[3]], [w[4], w[5], w[6], w[7]]);
-        let (sec, nsec) = if be {
-            (i32::from_be_bytes(s), u32::from_be_bytes(n))
-        } else {
-            (i32::from_le_bytes(s), u32::from_le_bytes(n))
-        };
-        let stamp = sec as i64 * NS_PER_S + nsec as i64;
-        let Ok(log_time) = i64::try_from(m.log_time) else {
-            continue;
-        };
-        if stamp != 0 {
-            out.push((stamp, log_time));
-        }
-    }
-    Ok(out)
+    Ok(mcap
+        .t_dev_ns
+        .iter()
+        .zip(&mcap.arrival_ns)
+        .filter(|(s, _)| **s != 0)
+        .map(|(&s, &a)| (s, a))
+        .collect())
 }
 
 /// The skew measured by the lower envelope of robot arrivals `(stamp, log_time)` over the
 /// device range `over` of the sync evidence: `(mean ppm, sd ppm, note)`; the reason as `Err`
 /// when there are too few arrivals or they do not cover the sync evidence.
+/// Time buckets the robot arrivals are thinned to before the lower-envelope fit.
+const ARRIVAL_BUCKETS: usize = 4096;
+
+/// The pair with the smallest `arrival − stamp` in each of `buckets` equal spans of stamp
+/// time (in time order); all pairs when there are no more than `buckets`.
+fn least_delayed_per_bucket(pairs: &[(i64, i64)], buckets: usize) -> Vec<(i64, i64)> {
+    if pairs.len() <= buckets {
+        return pairs.to_vec();
+    }
+    let s = span(pairs);
+    let width = ((s[1] - s[0]) / buckets as i64).max(1);
+    let mut best: Vec<Option<(i64, i64)>> = vec![None; buckets + 1];
+    for &(t, a) in pairs {
+        let b = (((t - s[0]) / width) as usize).min(buckets);
+        if best[b].is_none_or(|(bt, ba)| a - t < ba - bt) {
+            best[b] = Some((t, a));
+        }
+    }
+    best.into_iter().flatten().collect()
+}
+
 fn arrival_skew(
     arrivals: &[(i64, i64)],
     over: [i64; 2],
@@ -1047,7 +1035,11 @@ fn arrival_skew(
     if overlap < (over[1] - over[0]) / 2 {
         return Err("the MCAP arrivals cover less than half of the sync evidence".into());
     }
-    let f = fit_lower_envelope(arrivals, opts.gate_mads).map_err(|e| e.to_string())?;
+    // The envelope is made of the least-delayed arrivals: keep the least-delayed one of each
+    // of ARRIVAL_BUCKETS equal time buckets (over a bucket the envelope drifts by far less
+    // than a microsecond), so the fit costs the same for a 2-minute or a 2-hour log.
+    let thinned = least_delayed_per_bucket(arrivals, ARRIVAL_BUCKETS);
+    let f = fit_lower_envelope(&thinned, opts.gate_mads).map_err(|e| e.to_string())?;
     // Floor: a transport delay whose minimum drifts by ~1.5 µs over a 150 s case.
     let sd = f.skew_uncertainty_ppm.max(0.01);
     Ok((

@@ -655,6 +655,10 @@ impl<'r> State<'r> {
             ..Default::default()
         };
         out.t_dev_ns = order.iter().map(|&i| jt[i]).collect();
+        if !use_log_time {
+            let arrival = to_i64(&log_time)?;
+            out.arrival_ns = order.iter().map(|&i| arrival[i]).collect();
+        }
         let gather = |v: &[f64]| -> Vec<f64> {
             if v.is_empty() {
                 return Vec::new();

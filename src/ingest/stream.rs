@@ -143,6 +143,10 @@ pub struct RobotStream {
     pub tcp_translation_mm: Vec<[f64; 3]>,
     /// Digital output bits (empty when the log has none).
     pub digital_out: Vec<u32>,
+    /// Host arrival time of each sample (an MCAP message's `log_time`, on the recorder's
+    /// clock), a second clock evidence beside the device stamp; empty when the log has none
+    /// or its device stamps already are arrival times.
+    pub arrival_ns: Vec<i64>,
 }
 
 impl RobotStream {
