@@ -753,26 +753,12 @@ fn human_bytes(b: u64) -> String {
 
 fn tokenize(dir: &std::path::Path, out: &std::path::Path) -> anyhow::Result<()> {
     let t0 = Instant::now();
-    let case = Case::open(dir)?;
-    let (preop, streams) = rayon::join(
-        || crate::ingest::preop::read_preop(&case, &Default::default()),
-        || read_streams(&case),
-    );
-    let (preop, streams) = (preop?, streams?);
-    let aligned = crate::align::run::align_case(
-        &case,
-        &streams,
-        &preop.plan,
-        &preop.registration,
-        &Default::default(),
-    )?;
-    let tokens = crate::tokenize::run::tokenize_case(
-        &case,
-        &streams,
-        &preop,
-        &aligned,
-        &Default::default(),
-    )?;
+    let crate::export::build::PreparedCase {
+        case,
+        aligned,
+        tokens,
+        ..
+    } = crate::export::build::prepare_case(dir, &mut Default::default())?;
     let files = crate::tokenize::run::write_token_dir(&tokens, &aligned.timeline, out)?;
     let q = &tokens.qa;
     println!(

@@ -168,12 +168,23 @@ pub fn sweep_temporaries(dataset: &Path) -> Result<usize> {
     Ok(removed)
 }
 
-/// Builds one case into `dataset` (created if missing) and updates its manifest.
-pub fn build_case(case_dir: &Path, dataset: &Path) -> Result<BuildReport> {
-    let mut times = StageTimes::default();
-    if dataset.exists() {
-        sweep_temporaries(dataset)?;
-    }
+/// A case through ingest, align and tokenize: what `build` exports and `tokenize` writes.
+pub struct PreparedCase {
+    /// The opened case.
+    pub case: Case,
+    /// Imaging, plan and registration.
+    pub preop: crate::ingest::preop::Preop,
+    /// Every stream.
+    pub streams: crate::ingest::case_streams::Streams,
+    /// Clocks, latency and the timeline.
+    pub aligned: crate::align::run::Aligned,
+    /// PIT, TAST and AGT.
+    pub tokens: crate::tokenize::run::CaseTokens,
+}
+
+/// Runs ingest → align → tokenize on `case_dir` with default options, timing each stage
+/// into `times`.
+pub fn prepare_case(case_dir: &Path, times: &mut StageTimes) -> Result<PreparedCase> {
     let t = Instant::now();
     let case = Case::open(case_dir)?;
     let (preop, streams) = rayon::join(
@@ -202,6 +213,27 @@ pub fn build_case(case_dir: &Path, dataset: &Path) -> Result<BuildReport> {
         &Default::default(),
     )?;
     times.tokenize_s = t.elapsed().as_secs_f64();
+    Ok(PreparedCase {
+        case,
+        preop,
+        streams,
+        aligned,
+        tokens,
+    })
+}
+
+/// Builds one case into `dataset` (created if missing) and updates its manifest.
+pub fn build_case(case_dir: &Path, dataset: &Path) -> Result<BuildReport> {
+    let mut times = StageTimes::default();
+    if dataset.exists() {
+        sweep_temporaries(dataset)?;
+    }
+    let PreparedCase {
+        case,
+        aligned,
+        tokens,
+        ..
+    } = prepare_case(case_dir, &mut times)?;
 
     let t = Instant::now();
     let id = case.manifest.case_id.clone();
