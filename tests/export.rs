@@ -143,20 +143,10 @@ fn every_shard_opens_in_pyarrow_polars_and_duckdb_as_the_manifest_says() {
         serde_json::from_str(&std::fs::read_to_string(ds.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(m["cases"].as_object().unwrap().len(), 2, "{m}");
     assert_eq!(m["shards"].as_array().unwrap().len(), 8);
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let out = Command::new(python())
-        .arg(root.join("tests/python/check_dataset.py"))
-        .arg(&ds)
-        .arg(root.join("schemas/shards"))
-        .output()
-        .expect("python runs");
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let schemas = Path::new(env!("CARGO_MANIFEST_DIR")).join("schemas/shards");
+    let (ok, text) = run_python("check_dataset.py", &[ds.as_os_str(), schemas.as_os_str()]);
     eprintln!("{text}");
-    assert!(out.status.success(), "{text}");
+    assert!(ok, "{text}");
     assert!(text.contains("check_dataset: 8 shards"), "{text}");
     assert!(text.contains(", 0 problems"), "{text}");
 }

@@ -5,9 +5,6 @@
 
 mod common;
 
-use std::path::Path;
-use std::process::Command;
-
 use arthrocut::ingest::case::PLANE_IDS;
 use arthrocut::tokenize::grammar::{StartState, accepts};
 use arthrocut::tokenize::registry::{Quantizer, quantizer};
@@ -224,20 +221,12 @@ fn lark_and_accepts_agree_with_the_expected_verdicts() {
         .collect();
     let cases_path = dir.path().join("cases.json");
     std::fs::write(&cases_path, serde_json::to_vec(&json).unwrap()).unwrap();
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let res = Command::new(python())
-        .arg(root.join("tests/python/check_grammar.py"))
-        .arg(&out)
-        .arg(&cases_path)
-        .output()
-        .expect("python runs");
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&res.stdout),
-        String::from_utf8_lossy(&res.stderr)
+    let (ok, text) = run_python(
+        "check_grammar.py",
+        &[out.as_os_str(), cases_path.as_os_str()],
     );
     eprintln!("{text}");
-    assert!(res.status.success(), "lark disagrees:\n{text}");
+    assert!(ok, "lark disagrees:\n{text}");
     assert!(
         text.contains(&format!("check_grammar: {} strings", cases.len())),
         "{text}"
@@ -316,19 +305,12 @@ fn every_fixture_target_is_accepted_by_lark_and_unsafe_variants_are_not() {
         .collect();
     let cases_path = dir.path().join("cases.json");
     std::fs::write(&cases_path, serde_json::to_vec(&json).unwrap()).unwrap();
-    let res = Command::new(python())
-        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/check_grammar.py"))
-        .arg(&grammars)
-        .arg(&cases_path)
-        .output()
-        .expect("python runs");
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&res.stdout),
-        String::from_utf8_lossy(&res.stderr)
+    let (ok, text) = run_python(
+        "check_grammar.py",
+        &[grammars.as_os_str(), cases_path.as_os_str()],
     );
     eprintln!("{text}");
-    assert!(res.status.success(), "lark disagrees:\n{text}");
+    assert!(ok, "lark disagrees:\n{text}");
     assert!(
         text.contains(&format!("check_grammar: {} strings", cases.len())),
         "{text}"
