@@ -142,13 +142,17 @@ fn every_shard_opens_in_pyarrow_polars_and_duckdb_as_the_manifest_says() {
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(ds.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(m["cases"].as_object().unwrap().len(), 2, "{m}");
-    assert_eq!(m["shards"].as_array().unwrap().len(), 8);
+    assert_eq!(m["shards"].as_array().unwrap().len(), 14);
     let schemas = Path::new(env!("CARGO_MANIFEST_DIR")).join("schemas/shards");
     let (ok, text) = run_python("check_dataset.py", &[ds.as_os_str(), schemas.as_os_str()]);
     eprintln!("{text}");
     assert!(ok, "{text}");
-    assert!(text.contains("check_dataset: 8 shards"), "{text}");
-    assert!(text.contains(", 0 problems"), "{text}");
+    assert!(text.contains("check_dataset: 14 shards"), "{text}");
+    assert!(text.contains("3 readers, 0 problems"), "{text}");
+    assert!(
+        text.contains("check_exports: ") && text.contains(" files, 0 problems"),
+        "{text}"
+    );
 }
 
 /// Rewrites shard `rel` of dataset `ds` through `edit` (keeping its file metadata) and updates
@@ -251,8 +255,9 @@ fn validate_detects_corruption_drift_bad_images_and_grammar_invalid_targets() {
     let ok = validate(&clean);
     assert!(ok.ok, "{}{}", ok.stdout, ok.stderr);
     assert!(
-        ok.stdout
-            .contains("25 actions through the grammar, 32 images decoded, 0 problems"),
+        ok.stdout.contains(
+            "25 actions and 25 sample targets through the grammar, 32 images decoded, 0 problems"
+        ),
         "{}",
         ok.stdout
     );
@@ -373,4 +378,24 @@ fn validate_detects_corruption_drift_bad_images_and_grammar_invalid_targets() {
         r.stdout
     );
     assert!(r.stderr.contains("problems"), "{}", r.stderr);
+
+    // A missing image a sample names (the file and the manifest both say it should be there).
+    let ds = fresh("no-image");
+    let gone = format!("images/{id}/rgb_00023473.png");
+    std::fs::remove_file(ds.join(&gone)).unwrap();
+    let r = validate(&ds);
+    assert!(!r.ok);
+    assert!(
+        r.stdout.contains(&format!(
+            "shards/samples/{id}.parquet: row 1: image {gone} is missing"
+        )),
+        "{}",
+        r.stdout
+    );
+    assert!(
+        r.stdout
+            .contains(&format!("{gone}: listed in manifest.json but unreadable")),
+        "{}",
+        r.stdout
+    );
 }

@@ -403,11 +403,12 @@ fn validate(dataset: &std::path::Path, json: bool) -> anyhow::Result<()> {
             println!("  {}: {}", p.path, p.message);
         }
         println!(
-            "  {}: {} shards, {} rows, {} actions through the grammar, {} images decoded, {} problems",
+            "  {}: {} shards, {} rows, {} actions and {} sample targets through the grammar, {} images decoded, {} problems",
             dataset.display(),
             r.shards,
             r.rows,
             r.actions,
+            r.targets,
             r.images,
             r.problems.len()
         );

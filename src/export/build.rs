@@ -58,6 +58,59 @@ pub struct ShardEntry {
     pub schema_version: u32,
 }
 
+/// A non-shard file of the dataset (images, trainer exports, the template).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FileEntry {
+    /// Path relative to the dataset root.
+    pub path: String,
+    /// Case id (empty for dataset-wide files).
+    pub case_id: String,
+    /// File size.
+    pub bytes: u64,
+    /// BLAKE3 of the file, hex.
+    pub blake3: String,
+}
+
+impl FileEntry {
+    /// Size and BLAKE3 of `dataset/rel`.
+    pub fn of(dataset: &Path, rel: &str, case_id: &str) -> Result<FileEntry> {
+        let p = dataset.join(rel);
+        let bytes = std::fs::read(&p).at(&p)?;
+        Ok(FileEntry {
+            path: rel.into(),
+            case_id: case_id.into(),
+            bytes: bytes.len() as u64,
+            blake3: blake3::hash(&bytes).to_hex().to_string(),
+        })
+    }
+}
+
+/// Per case: its split, the keyed hash of its subject, and its QA summary.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CaseEntry {
+    /// `train`, `val` or `test`.
+    pub split: String,
+    /// Keyed hash of the subject key (cases of one patient share it).
+    pub subject_hash: String,
+    /// Samples kept.
+    pub samples: u64,
+    /// Samples dropped by curation.
+    pub samples_excluded: u64,
+    /// QA summary (token QA, clock-fit residuals, latency, dropouts).
+    pub qa: serde_json::Value,
+}
+
+/// Settings every case of a dataset must share.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DatasetSettings {
+    /// Sample options.
+    pub samples: super::samples::SampleOptions,
+    /// BLAKE3 of the instruction template (`template.toml`).
+    pub template_hash: String,
+    /// Hash of the split configuration.
+    pub split_config_hash: String,
+}
+
 /// `manifest.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Manifest {
@@ -75,6 +128,18 @@ pub struct Manifest {
     pub cases: BTreeMap<String, String>,
     /// Every shard, sorted by family then case.
     pub shards: Vec<ShardEntry>,
+    /// Settings shared by every case (absent in an empty dataset).
+    #[serde(default)]
+    pub settings: Option<DatasetSettings>,
+    /// Split, subject hash and QA per case.
+    #[serde(default)]
+    pub case_info: BTreeMap<String, CaseEntry>,
+    /// Cases per split.
+    #[serde(default)]
+    pub split_sizes: BTreeMap<String, u64>,
+    /// Every other file (images, trainer exports, template), sorted by path.
+    #[serde(default)]
+    pub files: Vec<FileEntry>,
 }
 
 impl Manifest {
@@ -91,6 +156,10 @@ impl Manifest {
                 .collect(),
             cases: BTreeMap::new(),
             shards: Vec::new(),
+            settings: None,
+            case_info: BTreeMap::new(),
+            split_sizes: BTreeMap::new(),
+            files: Vec::new(),
         }
     }
 
@@ -222,18 +291,72 @@ pub fn prepare_case(case_dir: &Path, times: &mut StageTimes) -> Result<PreparedC
     })
 }
 
-/// Builds one case into `dataset` (created if missing) and updates its manifest.
+/// What a build produces beyond the defaults of each stage: how samples are cut, the
+/// instruction template, the split file and whether curation drops what it flags.
+#[derive(Debug, Clone)]
+pub struct BuildOptions {
+    /// Sample window, horizon, Δt, images and pack budget.
+    pub samples: super::samples::SampleOptions,
+    /// The template's text as written into the dataset (`template.toml`).
+    pub template_text: String,
+    /// The parsed template.
+    pub template: super::samples::Template,
+    /// Split assignment.
+    pub splits: super::splits::SplitConfig,
+    /// Drop (rather than flag) the samples curation rules fail.
+    pub exclude_failing: bool,
+}
+
+impl Default for BuildOptions {
+    fn default() -> Self {
+        BuildOptions {
+            samples: Default::default(),
+            template_text: super::samples::DEFAULT_TEMPLATE.to_string(),
+            template: super::samples::Template::default_template(),
+            splits: Default::default(),
+            exclude_failing: false,
+        }
+    }
+}
+
+impl BuildOptions {
+    /// Options with the template read from `path`.
+    pub fn with_template_file(mut self, path: &Path) -> Result<BuildOptions> {
+        let text = std::fs::read_to_string(path).at(path)?;
+        self.template = super::samples::Template::parse(&text, path)?;
+        self.template_text = text;
+        Ok(self)
+    }
+
+    fn settings(&self) -> DatasetSettings {
+        DatasetSettings {
+            samples: self.samples.clone(),
+            template_hash: blake3::hash(self.template_text.as_bytes())
+                .to_hex()
+                .to_string(),
+            split_config_hash: self.splits.hash(),
+        }
+    }
+}
+
+/// Builds one case into `dataset` (created if missing) with default options.
 pub fn build_case(case_dir: &Path, dataset: &Path) -> Result<BuildReport> {
+    build_case_with(case_dir, dataset, &BuildOptions::default())
+}
+
+/// Builds one case into `dataset` (created if missing) and updates its manifest.
+pub fn build_case_with(
+    case_dir: &Path,
+    dataset: &Path,
+    options: &BuildOptions,
+) -> Result<BuildReport> {
     let mut times = StageTimes::default();
+    options.samples.check().map_err(Error::Config)?;
     if dataset.exists() {
         sweep_temporaries(dataset)?;
     }
-    let PreparedCase {
-        case,
-        aligned,
-        tokens,
-        ..
-    } = prepare_case(case_dir, &mut times)?;
+    let prepared = prepare_case(case_dir, &mut times)?;
+    let (case, aligned, tokens) = (&prepared.case, &prepared.aligned, &prepared.tokens);
 
     let t = Instant::now();
     let id = case.manifest.case_id.clone();
@@ -263,9 +386,9 @@ pub fn build_case(case_dir: &Path, dataset: &Path) -> Result<BuildReport> {
     )];
     use super::token_shards as ts;
     let families = [
-        (ts::tast_spec(), ts::tast_batch(tl, &tokens)?),
-        (ts::agt_spec(), ts::agt_batch(&tokens)?),
-        (ts::pit_spec(), ts::pit_batch(&id, &tokens)?),
+        (ts::tast_spec(), ts::tast_batch(tl, tokens)?),
+        (ts::agt_spec(), ts::agt_batch(tokens)?),
+        (ts::pit_spec(), ts::pit_batch(&id, tokens)?),
     ];
     for (spec, (schema, batch)) in families {
         let image_opts = ParquetOptions {
@@ -286,15 +409,87 @@ pub fn build_case(case_dir: &Path, dataset: &Path) -> Result<BuildReport> {
         shards.push(entry(dataset, &spec.family, &id, spec.version, info));
     }
 
+    // Samples, packs, the frames they carry, their image files and the trainer exports.
+    use super::sample_shards as ss;
+    use super::samples::{case_samples, pack_samples, write_sample_images};
+    let subject = case.manifest.subject.clone().unwrap_or_else(|| id.clone());
+    let split = options.splits.assign(&id, &subject);
+    let settings = options.settings();
+    let flags: Vec<super::samples::StepFlag> = Vec::new();
+    let cs = case_samples(
+        &prepared,
+        &options.samples,
+        &options.template,
+        &flags,
+        options.exclude_failing,
+    )?;
+    let packs = pack_samples(
+        &cs.samples,
+        &tokens.pit.text,
+        options.samples.horizon,
+        options.samples.context_tokens,
+    );
+    let mut pack_of = vec![0; cs.samples.len()];
+    for (k, p) in packs.iter().enumerate() {
+        for &j in &p.samples {
+            pack_of[j] = k;
+        }
+    }
+    let frames = ss::sample_frames(&cs);
+    let training = [
+        (
+            ss::samples_spec(),
+            ss::samples_batch(&prepared, split, &cs, &pack_of)?,
+            1024,
+        ),
+        (
+            ss::packs_spec(),
+            ss::packs_batch(&prepared, split, &cs, &packs)?,
+            256,
+        ),
+        (ss::frames_spec(), ss::frames_batch(&prepared, &frames)?, 16),
+    ];
+    for (spec, (schema, batch), rows_per_group) in training {
+        let info = write_shard(
+            &dir(&spec.family)?,
+            &schema,
+            [Ok(batch)],
+            &ss::sample_meta(&spec, &id, &options.samples, &settings.template_hash),
+            &ParquetOptions {
+                rows_per_group,
+                max_group_bytes: Some(64 << 20),
+                ..opts
+            },
+        )?;
+        shards.push(entry(dataset, &spec.family, &id, spec.version, info));
+    }
+    let mut files = Vec::new();
+    for rel in write_sample_images(dataset, &id, &prepared, &cs.samples)? {
+        files.push(FileEntry::of(dataset, &rel, &id)?);
+    }
+    let exports =
+        super::trainer::write_trainer_exports(dataset, &prepared, split, &cs, &options.template)?;
+    for rel in [&exports.qwen_vl, &exports.messages, &exports.llamafactory] {
+        files.push(FileEntry::of(dataset, rel, &id)?);
+    }
+
     // The case record: QA and provenance.
     let cases_dir = dataset.join("cases");
     std::fs::create_dir_all(&cases_dir).at(&cases_dir)?;
     let record = serde_json::json!({
         "case_id": id,
         "knee_side": case.manifest.knee_side,
+        "split": split,
         "grid": tl.grid,
         "provenance": aligned.provenance,
         "token_qa": tokens.qa,
+        "samples": {
+            "kept": cs.samples.len(),
+            "skipped_out_of_range": cs.skipped_out_of_range,
+            "excluded": cs.excluded,
+            "packs": packs.len(),
+            "frames": frames.len(),
+        },
         "pit": {
             "femur": tokens.pit.femur,
             "tibia": tokens.pit.tibia,
@@ -307,8 +502,53 @@ pub fn build_case(case_dir: &Path, dataset: &Path) -> Result<BuildReport> {
         (serde_json::to_string_pretty(&record).map_err(|e| Error::Config(e.to_string()))? + "\n")
             .as_bytes(),
     )?;
+    let case_entry = CaseEntry {
+        split: split.into(),
+        subject_hash: options.splits.subject_hash(&subject),
+        samples: cs.samples.len() as u64,
+        samples_excluded: cs.excluded.len() as u64,
+        qa: serde_json::json!({
+            "token_qa": tokens.qa,
+            "clock_residual_rms_ns": aligned.provenance.clocks.fits.iter()
+                .map(|f| (f.stream.clone(), f.residual_rms_ns)).collect::<BTreeMap<_, _>>(),
+            "latency": aligned.provenance.latency,
+            "exclusions": cs.excluded,
+        }),
+    };
 
-    // The manifest, last: replace this case's entries, keep the others.
+    update_manifest(
+        dataset,
+        &id,
+        rel,
+        shards.clone(),
+        files,
+        case_entry,
+        &settings,
+        options,
+    )?;
+    times.export_s = t.elapsed().as_secs_f64();
+    Ok(BuildReport {
+        case_id: id,
+        shards,
+        times,
+        qa: tokens.qa.clone(),
+    })
+}
+
+/// Replaces the case's entries in `manifest.json` (keeping the other cases'), refreshes the
+/// dataset-wide files (`template.toml`, `dataset_info.json`) and writes the manifest last.
+#[allow(clippy::too_many_arguments)]
+fn update_manifest(
+    dataset: &Path,
+    id: &str,
+    record_rel: String,
+    shards: Vec<ShardEntry>,
+    files: Vec<FileEntry>,
+    case_entry: CaseEntry,
+    settings: &DatasetSettings,
+    options: &BuildOptions,
+) -> Result<()> {
+    let manifest_path = dataset.join("manifest.json");
     let mut manifest = match Manifest::read(dataset) {
         Ok(m) => m,
         Err(Error::Io { .. }) => Manifest::empty(),
@@ -317,31 +557,72 @@ pub fn build_case(case_dir: &Path, dataset: &Path) -> Result<BuildReport> {
     let fresh = Manifest::empty();
     if manifest.registry_hash != fresh.registry_hash {
         return Err(Error::invalid(
-            dataset.join("manifest.json"),
+            &manifest_path,
             format!(
                 "the dataset was built with token registry {}, this arthrocut has {}: build into a new dataset",
                 manifest.registry_hash, fresh.registry_hash
             ),
         ));
     }
+    let others = manifest.cases.keys().any(|c| c != id);
+    if let Some(have) = &manifest.settings
+        && have != settings
+        && others
+    {
+        return Err(Error::invalid(
+            &manifest_path,
+            format!(
+                "the dataset's other cases were built with other settings (sample options, template or split file): {} vs {}; build into a new dataset",
+                serde_json::to_string(have).unwrap_or_default(),
+                serde_json::to_string(settings).unwrap_or_default()
+            ),
+        ));
+    }
+    manifest.settings = Some(settings.clone());
     manifest.schema_versions = fresh.schema_versions;
     manifest.tool_version = fresh.tool_version;
-    manifest.cases.insert(id.clone(), rel);
+    manifest.cases.insert(id.to_string(), record_rel);
+    manifest.case_info.insert(id.to_string(), case_entry);
+    super::splits::check_subjects(
+        manifest
+            .case_info
+            .iter()
+            .map(|(c, e)| (c.as_str(), e.split.as_str(), e.subject_hash.as_str())),
+    )
+    .map_err(|m| Error::invalid(&manifest_path, m))?;
+    manifest.split_sizes = BTreeMap::new();
+    for e in manifest.case_info.values() {
+        *manifest.split_sizes.entry(e.split.clone()).or_insert(0) += 1;
+    }
     manifest.shards.retain(|s| s.case_id != id);
-    manifest.shards.extend(shards.iter().cloned());
+    manifest.shards.extend(shards);
     manifest
         .shards
         .sort_by(|a, b| (&a.family, &a.case_id).cmp(&(&b.family, &b.case_id)));
+
+    // Dataset-wide files.
     write_atomic(
-        &dataset.join("manifest.json"),
-        (serde_json::to_string_pretty(&manifest).map_err(|e| Error::Config(e.to_string()))? + "\n")
+        &dataset.join("template.toml"),
+        options.template_text.as_bytes(),
+    )?;
+    let splits: std::collections::BTreeSet<String> = manifest.split_sizes.keys().cloned().collect();
+    let info = super::trainer::dataset_info(&splits);
+    write_atomic(
+        &dataset.join("dataset_info.json"),
+        (serde_json::to_string_pretty(&info).map_err(|e| Error::Config(e.to_string()))? + "\n")
             .as_bytes(),
     )?;
-    times.export_s = t.elapsed().as_secs_f64();
-    Ok(BuildReport {
-        case_id: id,
-        shards,
-        times,
-        qa: tokens.qa,
-    })
+    manifest
+        .files
+        .retain(|f| f.case_id != id && !f.case_id.is_empty());
+    manifest.files.extend(files);
+    for rel in ["template.toml", "dataset_info.json"] {
+        manifest.files.push(FileEntry::of(dataset, rel, "")?);
+    }
+    manifest.files.sort_by(|a, b| a.path.cmp(&b.path));
+    write_atomic(
+        &manifest_path,
+        (serde_json::to_string_pretty(&manifest).map_err(|e| Error::Config(e.to_string()))? + "\n")
+            .as_bytes(),
+    )
 }

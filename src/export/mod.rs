@@ -5,7 +5,11 @@
 pub mod build;
 pub mod nifti_write;
 pub mod parquet;
+pub mod sample_shards;
+pub mod samples;
 pub mod schema;
+pub mod splits;
 pub mod timeline_shard;
 pub mod token_shards;
+pub mod trainer;
 pub mod validate;

@@ -50,6 +50,10 @@ pub enum FieldType {
     /// Arrow `FixedSizeList<Float64>` (items nullable as Arrow's default list field; the
     /// writers null a whole list, never an item).
     Float64List(ListLen),
+    /// Arrow `List<Utf8>` of any length (e.g. the image paths of a sample).
+    Utf8List,
+    /// Arrow `List<Int64>` of any length (e.g. byte offsets of supervised spans).
+    Int64List,
 }
 
 impl fmt::Display for FieldType {
@@ -61,6 +65,8 @@ impl fmt::Display for FieldType {
             FieldType::Float64 => f.write_str("float64"),
             FieldType::Utf8 => f.write_str("utf8"),
             FieldType::Binary => f.write_str("binary"),
+            FieldType::Utf8List => f.write_str("list<utf8>"),
+            FieldType::Int64List => f.write_str("list<int64>"),
             FieldType::Float64List(ListLen::Fixed(n)) => {
                 write!(f, "fixed_size_list<float64, {n}>")
             }
@@ -88,6 +94,8 @@ impl TryFrom<String> for FieldType {
             "float64" => FieldType::Float64,
             "utf8" => FieldType::Utf8,
             "binary" => FieldType::Binary,
+            "list<utf8>" => FieldType::Utf8List,
+            "list<int64>" => FieldType::Int64List,
             _ => {
                 let len = s
                     .strip_prefix("fixed_size_list<float64, ")
@@ -120,6 +128,12 @@ impl FieldType {
             FieldType::Float64 => DataType::Float64,
             FieldType::Utf8 => DataType::Utf8,
             FieldType::Binary => DataType::Binary,
+            FieldType::Utf8List => {
+                DataType::List(Arc::new(Field::new_list_field(DataType::Utf8, true)))
+            }
+            FieldType::Int64List => {
+                DataType::List(Arc::new(Field::new_list_field(DataType::Int64, true)))
+            }
             FieldType::Float64List(ListLen::Fixed(n)) => DataType::FixedSizeList(
                 Arc::new(Field::new_list_field(DataType::Float64, true)),
                 i32::try_from(*n).ok()?,
@@ -138,6 +152,8 @@ impl FieldType {
             DataType::Float64 => FieldType::Float64,
             DataType::Utf8 => FieldType::Utf8,
             DataType::Binary => FieldType::Binary,
+            DataType::List(item) if item.data_type() == &DataType::Utf8 => FieldType::Utf8List,
+            DataType::List(item) if item.data_type() == &DataType::Int64 => FieldType::Int64List,
             DataType::FixedSizeList(item, n) if item.data_type() == &DataType::Float64 => {
                 FieldType::Float64List(ListLen::Fixed(usize::try_from(*n).ok()?))
             }
@@ -456,6 +472,7 @@ pub fn check(
 pub fn shard_schemas() -> Vec<ShardSchema> {
     let mut v = vec![super::timeline_shard::timeline_spec()];
     v.extend(super::token_shards::token_specs());
+    v.extend(super::sample_shards::sample_specs());
     v
 }
 

@@ -23,7 +23,13 @@ pub const TAST_SCHEMA_VERSION: u32 = 1;
 /// Schema version of the `agt` family.
 pub const AGT_SCHEMA_VERSION: u32 = 1;
 
-fn f(name: &str, t: FieldType, nullable: bool, unit: Option<&str>, meaning: &str) -> FieldSpec {
+pub(super) fn f(
+    name: &str,
+    t: FieldType,
+    nullable: bool,
+    unit: Option<&str>,
+    meaning: &str,
+) -> FieldSpec {
     FieldSpec {
         name: name.into(),
         data_type: t,
@@ -33,7 +39,7 @@ fn f(name: &str, t: FieldType, nullable: bool, unit: Option<&str>, meaning: &str
     }
 }
 
-fn family(name: &str, version: u32, fields: Vec<FieldSpec>) -> ShardSchema {
+pub(super) fn family(name: &str, version: u32, fields: Vec<FieldSpec>) -> ShardSchema {
     ShardSchema {
         family: name.into(),
         version,
@@ -272,14 +278,17 @@ pub fn token_meta(spec: &ShardSchema, case_id: &str) -> ShardMeta {
     }
 }
 
-fn batch(spec: &ShardSchema, columns: Vec<ArrayRef>) -> Result<(SchemaRef, RecordBatch)> {
+pub(super) fn batch(
+    spec: &ShardSchema,
+    columns: Vec<ArrayRef>,
+) -> Result<(SchemaRef, RecordBatch)> {
     let schema: SchemaRef = Arc::new(spec.to_arrow()?);
     let b = RecordBatch::try_new(schema.clone(), columns)
         .map_err(|e| Error::Config(format!("{} shard: {e}", spec.family)))?;
     Ok((schema, b))
 }
 
-fn list3(values: Vec<Option<[f64; 3]>>) -> ArrayRef {
+pub(super) fn list3(values: Vec<Option<[f64; 3]>>) -> ArrayRef {
     use arrow_array::builder::{FixedSizeListBuilder, Float64Builder};
     let mut b = FixedSizeListBuilder::new(Float64Builder::new(), 3);
     for v in values {

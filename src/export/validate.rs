@@ -36,6 +36,8 @@ pub struct ValidateReport {
     pub rows: u64,
     /// Action texts checked against the grammar.
     pub actions: usize,
+    /// Sample targets checked against the grammar.
+    pub targets: usize,
     /// PIT images decoded.
     pub images: usize,
     /// Everything wrong; empty for a valid dataset.
@@ -103,12 +105,18 @@ pub fn validate_dataset(dataset: &Path) -> Result<ValidateReport> {
     let listed: BTreeSet<&str> = manifest.shards.iter().map(|s| s.path.as_str()).collect();
     let mut problems = Vec::new();
     for s in &manifest.shards {
-        let mut found = check_shard(dataset, s, &specs, &mut r.actions, &mut r.images);
+        let counter = if s.family == "samples" {
+            &mut r.targets
+        } else {
+            &mut r.actions
+        };
+        let mut found = check_shard(dataset, s, &specs, counter, &mut r.images);
         problems.append(&mut found);
         r.shards += 1;
         r.rows += s.rows;
     }
     r.problems.append(&mut problems);
+    check_files(dataset, &manifest, &mut r);
     // Shard files the manifest does not list.
     if let Ok(families) = std::fs::read_dir(dataset.join("shards")) {
         for fam in families.flatten() {
@@ -197,6 +205,10 @@ fn check_shard(
             ));
         }
     }
+    if s.family == "samples" && out.is_empty() {
+        check_samples(dataset, s, &path, actions, &mut out);
+        return out;
+    }
     if !matches!(s.family.as_str(), "agt" | "pit") || !out.is_empty() {
         return out;
     }
@@ -273,4 +285,185 @@ fn check_shard(
         row += b.num_rows();
     }
     out
+}
+
+/// The image tag of the dataset's template (`template.toml`), `<image>` if unreadable.
+fn image_tag(dataset: &Path) -> String {
+    std::fs::read_to_string(dataset.join("template.toml"))
+        .ok()
+        .and_then(|t| super::samples::Template::parse(&t, &dataset.join("template.toml")).ok())
+        .map_or_else(|| "<image>".to_string(), |t| t.image)
+}
+
+/// Every sample's target through the grammar from its root, every image it names present,
+/// and as many image tags in its prompt as images.
+fn check_samples(
+    dataset: &Path,
+    s: &ShardEntry,
+    path: &Path,
+    actions: &mut usize,
+    out: &mut Vec<Problem>,
+) {
+    use arrow_array::ListArray;
+    let mut bad = |m: String| {
+        out.push(Problem {
+            path: s.path.clone(),
+            message: m,
+        })
+    };
+    let batches = match read_all(path) {
+        Ok(b) => b,
+        Err(e) => return bad(format!("unreadable rows: {e}")),
+    };
+    let tag = image_tag(dataset);
+    let mut row = 0usize;
+    for b in &batches {
+        let (Some(target), Some(root), Some(prompt), Some(images)) = (
+            column::<StringArray>(b, "target"),
+            column::<StringArray>(b, "grammar_root"),
+            column::<StringArray>(b, "prompt"),
+            column::<ListArray>(b, "images"),
+        ) else {
+            return bad("samples shard without target/grammar_root/prompt/images".into());
+        };
+        for i in 0..b.num_rows() {
+            *actions += 1;
+            match StartState::from_rule_name(root.value(i)) {
+                None => bad(format!(
+                    "row {}: unknown grammar root {:?}",
+                    row + i,
+                    root.value(i)
+                )),
+                Some(start) => {
+                    if let Err(e) = accepts(start, target.value(i)) {
+                        bad(format!(
+                            "row {}: target {} is not accepted by the AGT grammar from {}: {e}",
+                            row + i,
+                            target.value(i),
+                            root.value(i)
+                        ));
+                    }
+                }
+            }
+            let list = images.value(i);
+            let Some(names) = list.as_any().downcast_ref::<StringArray>() else {
+                return bad("samples.images is not a list of strings".into());
+            };
+            let tags = prompt.value(i).matches(tag.as_str()).count();
+            if tags != names.len() {
+                bad(format!(
+                    "row {}: the prompt holds {tags} {tag} tags for {} images",
+                    row + i,
+                    names.len()
+                ));
+            }
+            for k in 0..names.len() {
+                let name = names.value(k);
+                if !dataset.join(name).is_file() {
+                    bad(format!("row {}: image {name} is missing", row + i));
+                }
+            }
+        }
+        row += b.num_rows();
+    }
+}
+
+/// Listed non-shard files with their size and BLAKE3; trainer exports parse with as many
+/// image tags as images; no image or export file left out of the manifest; no subject in
+/// two splits.
+fn check_files(dataset: &Path, manifest: &Manifest, r: &mut ValidateReport) {
+    let mut bad = |path: &str, message: String| {
+        r.problems.push(Problem {
+            path: path.into(),
+            message,
+        })
+    };
+    let tag = image_tag(dataset);
+    for f in &manifest.files {
+        let bytes = match std::fs::read(dataset.join(&f.path)) {
+            Ok(b) => b,
+            Err(e) => {
+                bad(
+                    &f.path,
+                    format!("listed in manifest.json but unreadable: {e}"),
+                );
+                continue;
+            }
+        };
+        if bytes.len() as u64 != f.bytes {
+            bad(
+                &f.path,
+                format!("{} bytes, manifest.json says {}", bytes.len(), f.bytes),
+            );
+        }
+        let hash = blake3::hash(&bytes).to_hex().to_string();
+        if hash != f.blake3 {
+            bad(
+                &f.path,
+                format!(
+                    "BLAKE3 {hash} differs from manifest.json's {} (corrupted or replaced)",
+                    f.blake3
+                ),
+            );
+        }
+        if f.path.ends_with(".jsonl") {
+            for (n, line) in String::from_utf8_lossy(&bytes).lines().enumerate() {
+                let v: serde_json::Value = match serde_json::from_str(line) {
+                    Ok(v) => v,
+                    Err(e) => {
+                        bad(&f.path, format!("line {}: not JSON: {e}", n + 1));
+                        continue;
+                    }
+                };
+                let images = v["images"].as_array().map_or(0, Vec::len);
+                let tags: usize = v["messages"]
+                    .as_array()
+                    .into_iter()
+                    .flatten()
+                    .filter_map(|m| m["content"].as_str())
+                    .map(|c| c.matches(tag.as_str()).count())
+                    .sum();
+                if tags != images {
+                    bad(
+                        &f.path,
+                        format!("line {}: {tags} {tag} tags for {images} images", n + 1),
+                    );
+                }
+                for im in v["images"].as_array().into_iter().flatten() {
+                    let name = im.as_str().unwrap_or_default();
+                    if !dataset.join(name).is_file() {
+                        bad(&f.path, format!("line {}: image {name} is missing", n + 1));
+                    }
+                }
+            }
+        }
+    }
+    let listed: BTreeSet<&str> = manifest.files.iter().map(|f| f.path.as_str()).collect();
+    let mut dirs = vec![dataset.join("images"), dataset.join("exports")];
+    while let Some(d) = dirs.pop() {
+        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                dirs.push(p);
+                continue;
+            }
+            let rel = p
+                .strip_prefix(dataset)
+                .unwrap_or(&p)
+                .to_string_lossy()
+                .replace('\\', "/");
+            let name = e.file_name().to_string_lossy().into_owned();
+            if !name.starts_with('.') && !listed.contains(rel.as_str()) {
+                bad(&rel, "file not listed in manifest.json".into());
+            }
+        }
+    }
+    if let Err(m) = super::splits::check_subjects(
+        manifest
+            .case_info
+            .iter()
+            .map(|(c, e)| (c.as_str(), e.split.as_str(), e.subject_hash.as_str())),
+    ) {
+        bad("manifest.json", m);
+    }
 }

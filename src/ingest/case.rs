@@ -21,6 +21,11 @@ pub struct CaseManifest {
     pub format_version: u32,
     /// Pseudonymous case identifier (never a patient identifier): `[A-Za-z0-9_-]{1,64}`.
     pub case_id: String,
+    /// Pseudonymous subject key grouping the cases of one patient (both knees, revisions), so
+    /// dataset splits never put one patient in two splits. Never written to an output (only a
+    /// keyed hash of it); default: the case id.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub subject: Option<String>,
     /// Operated knee.
     pub knee_side: KneeSide,
     /// Where each input lives, relative to the case folder.
@@ -173,6 +178,14 @@ impl CaseManifest {
                     "format_version = {} is not supported (this build reads {CASE_FORMAT_VERSION})",
                     self.format_version
                 ),
+            ));
+        }
+        if let Some(s) = &self.subject
+            && (s.is_empty() || s.len() > 128 || s.chars().any(char::is_control))
+        {
+            return Err(Error::invalid(
+                path,
+                "subject must be 1–128 characters without control characters".to_string(),
             ));
         }
         let id_ok = !self.case_id.is_empty()

@@ -552,6 +552,7 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
     let manifest = CaseManifest {
         format_version: CASE_FORMAT_VERSION,
         case_id: case_id.clone(),
+        subject: None,
         knee_side: side,
         files: FileMap {
             ct_dicom: Some(layout::CT_DICOM.into()),

@@ -7,12 +7,18 @@ For each shard the manifest lists: the file's size equals `bytes`; pyarrow, pola
 each count `rows` rows; the column names and order equal the schema file's fields; the
 non-nullable columns hold no nulls; the file metadata carries the family, schema version and
 registry hash the manifest gives, and every field with a unit carries it in its metadata.
+Then loads the trainer exports with Hugging Face `datasets` (the ms-swift / LLaMA-Factory
+JSONL and the LLaMA-Factory Parquet of every split, as `dataset_info.json` names them) and the
+Qwen-VL JSON with `json`: row counts equal the manifest's samples per split, every image exists
+under the dataset root, and each row holds one `<image>` per listed image.
 Prints one line per shard and a summary `check_dataset: N shards, R rows, 3 readers, K
-problems`; exits 1 on any problem.
+problems` and `check_exports: S samples, F files, K problems`; exits 1 on any problem.
 """
 
 import json
+import os
 import sys
+import tempfile
 from pathlib import Path
 
 import duckdb
@@ -75,7 +81,73 @@ def main() -> int:
     print(
         f"check_dataset: {len(manifest['shards'])} shards, {total} rows, 3 readers, {len(problems)} problems"
     )
-    return 1 if problems else 0
+    export_problems = check_exports(root, manifest)
+    return 1 if problems or export_problems else 0
+
+
+def check_exports(root: Path, manifest: dict) -> list:
+    """The trainer exports through `datasets` (offline, cache in a temporary folder)."""
+    os.environ["HF_HUB_OFFLINE"] = "1"
+    os.environ["HF_DATASETS_CACHE"] = tempfile.mkdtemp(prefix="hf-cache-")
+    import datasets
+
+    datasets.disable_progress_bars()
+    problems = []
+    info = json.loads((root / "dataset_info.json").read_text())
+    per_split = {}
+    for case, e in manifest["case_info"].items():
+        per_split[e["split"]] = per_split.get(e["split"], 0) + e["samples"]
+    samples = files = 0
+    for split, want in sorted(per_split.items()):
+        for name, kind, ext in [
+            (f"arthrocut_{split}", "json", "jsonl"),
+            (f"arthrocut_{split}_parquet", "parquet", "parquet"),
+        ]:
+            entry = info.get(name)
+            if entry is None:
+                problems.append(f"dataset_info.json lacks {name}")
+                continue
+            folder = root / entry["file_name"]
+            paths = sorted(str(p) for p in folder.glob(f"*.{ext}"))
+            files += len(paths)
+            ds = datasets.load_dataset(kind, data_files={split: paths}, split=split)
+            if ds.num_rows != want:
+                problems.append(f"{name}: datasets reads {ds.num_rows} rows, manifest says {want}")
+            if set(ds.column_names) < {"messages", "images"}:
+                problems.append(f"{name}: columns {ds.column_names}")
+                continue
+            for i, row in enumerate(ds):
+                tags = sum(m["content"].count("<image>") for m in row["messages"])
+                if tags != len(row["images"]):
+                    problems.append(f"{name} row {i}: {tags} <image> tags, {len(row['images'])} images")
+                roles = [m["role"] for m in row["messages"]]
+                if roles != ["system", "user", "assistant"]:
+                    problems.append(f"{name} row {i}: roles {roles}")
+                for im in row["images"]:
+                    if not (root / im).is_file():
+                        problems.append(f"{name} row {i}: image {im} missing")
+            samples += ds.num_rows if kind == "json" else 0
+            print(f"{name}: datasets loaded {ds.num_rows} rows from {len(paths)} files")
+        n = 0
+        for p in sorted((root / "exports" / "qwen_vl" / split).glob("*.json")):
+            files += 1
+            for i, row in enumerate(json.loads(p.read_text())):
+                n += 1
+                images = row.get("images") or ([row["image"]] if "image" in row else [])
+                tags = sum(c["value"].count("<image>") for c in row["conversations"])
+                if tags != len(images):
+                    problems.append(f"{p.name} row {i}: {tags} <image> tags, {len(images)} images")
+                if [c["from"] for c in row["conversations"]] != ["human", "gpt"]:
+                    problems.append(f"{p.name} row {i}: turns are not human, gpt")
+                for im in images:
+                    if not (root / im).is_file():
+                        problems.append(f"{p.name} row {i}: image {im} missing")
+        if n != want:
+            problems.append(f"qwen_vl/{split}: {n} rows, manifest says {want}")
+    for p in problems:
+        print("PROBLEM", p)
+    print(f"check_exports: {samples} samples, {files} files, {len(problems)} problems")
+    return problems
 
 
 if __name__ == "__main__":
