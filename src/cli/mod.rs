@@ -131,6 +131,8 @@ pub enum Command {
         /// Print the report as JSON.
         #[arg(long)]
         json: bool,
+        #[command(flatten)]
+        dataset: DatasetArgs,
     },
     /// Check a dataset: checksums, shard schemas, file metadata, every action against the
     /// grammar, every PIT image, the manifest. Exit status 1 when anything is wrong.
@@ -276,7 +278,12 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Demo { dir } => demo(dir),
         Command::Tokenize { case, out } => tokenize(&case, &out),
-        Command::Build { case, out, json } => build(&case, &out, json),
+        Command::Build {
+            case,
+            out,
+            json,
+            dataset,
+        } => build(&case, &out, json, &dataset.options()?),
         Command::Validate { dataset, json } => validate(&dataset, json),
         Command::Schemas { out } => {
             for p in crate::export::schema::write_shard_schemas(&out)? {
@@ -383,11 +390,15 @@ fn demo(dir: PathBuf) -> anyhow::Result<()> {
             .with_context(|| format!("removing the previous demo dataset {}", dataset.display()))?;
     }
     println!("\nbuild (ingest → align → tokenize → export):");
-    build(&case, &dataset, false)?;
+    build(&case, &dataset, false, &Default::default())?;
     println!("\nvalidate:");
     validate(&dataset, false)?;
     println!(
-        "\nthe case is at {}, its dataset at {} (manifest.json lists every shard)",
+        "\nthe case is at {}, its dataset at {}:\n  \
+         manifest.json (every shard and file with BLAKE3), template.toml, dataset_info.json\n  \
+         shards/{{timeline,tast,agt,pit,samples,packs,frames}}/ (Parquet: pyarrow, polars, DuckDB, datasets)\n  \
+         exports/qwen_vl, exports/messages (ms-swift, LLaMA-Factory), exports/llamafactory (Parquet)\n  \
+         images/ (the key views and RGB-D frames the samples name)",
         case.display(),
         dataset.display()
     );
@@ -425,9 +436,77 @@ fn validate(dataset: &std::path::Path, json: bool) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn build(case: &std::path::Path, dataset: &std::path::Path, json: bool) -> anyhow::Result<()> {
+/// How samples are cut and assigned: the options every case of a dataset shares.
+#[derive(Debug, Clone, clap::Args)]
+pub struct DatasetArgs {
+    /// TAST blocks in a sample's observation window (W).
+    #[arg(long, default_value_t = 8)]
+    window_blocks: usize,
+    /// Grid steps between the window's blocks.
+    #[arg(long, default_value_t = 4)]
+    stride_steps: usize,
+    /// Actions in a sample's target (H).
+    #[arg(long, default_value_t = 3)]
+    horizon: usize,
+    /// Δt: end the window this many ms before the action (latency compensation).
+    #[arg(long, default_value_t = 0.0)]
+    shift_ms: f64,
+    /// RGB-D frames per sample at most.
+    #[arg(long, default_value_t = 2)]
+    max_frames: usize,
+    /// Token budget of a pack.
+    #[arg(long, default_value_t = 8192)]
+    context_tokens: usize,
+    /// Instruction template (default: schemas/sft-template.toml, built in).
+    #[arg(long)]
+    template: Option<PathBuf>,
+    /// Split file (TOML: key, train/val/test fractions, overrides; default 0.8/0.1/0.1).
+    #[arg(long)]
+    splits: Option<PathBuf>,
+    /// Drop the samples that curation rules flag (default: keep them, flagged).
+    #[arg(long)]
+    exclude_failing: bool,
+}
+
+impl DatasetArgs {
+    /// The build options these flags give.
+    pub fn options(&self) -> anyhow::Result<crate::export::build::BuildOptions> {
+        use crate::export::build::BuildOptions;
+        if !(self.shift_ms.is_finite() && self.shift_ms >= 0.0) {
+            anyhow::bail!("--shift-ms {} must be a finite number ≥ 0", self.shift_ms);
+        }
+        let mut o = BuildOptions::default();
+        o.samples = crate::export::samples::SampleOptions {
+            window_blocks: self.window_blocks,
+            stride_steps: self.stride_steps,
+            horizon: self.horizon,
+            shift_ns: (self.shift_ms * 1e6).round() as i64,
+            max_frames: self.max_frames,
+            context_tokens: self.context_tokens,
+            ..o.samples
+        };
+        o.samples
+            .check()
+            .map_err(|m| anyhow::anyhow!("sample options: {m}"))?;
+        if let Some(t) = &self.template {
+            o = o.with_template_file(t)?;
+        }
+        if let Some(s) = &self.splits {
+            o.splits = crate::export::splits::SplitConfig::read(s)?;
+        }
+        o.exclude_failing = self.exclude_failing;
+        Ok(o)
+    }
+}
+
+fn build(
+    case: &std::path::Path,
+    dataset: &std::path::Path,
+    json: bool,
+    options: &crate::export::build::BuildOptions,
+) -> anyhow::Result<()> {
     let t = Instant::now();
-    let r = crate::export::build::build_case(case, dataset)?;
+    let r = crate::export::build::build_case_with(case, dataset, options)?;
     if json {
         println!("{}", serde_json::to_string_pretty(&r)?);
         return Ok(());
@@ -443,6 +522,10 @@ fn build(case: &std::path::Path, dataset: &std::path::Path, json: bool) -> anyho
             &s.blake3[..16]
         );
     }
+    println!(
+        "  samples: {} ({} split), {} packs, {} excluded by curation",
+        r.samples, r.split, r.packs, r.samples_excluded
+    );
     let q = &r.qa;
     println!(
         "  tokens: PIT {}, TAST mean {:.1} per step; {} values out of range, {} safety violations, {} commands outside the grid",

@@ -182,6 +182,14 @@ pub struct BuildReport {
     pub times: StageTimes,
     /// Token QA counts.
     pub qa: crate::tokenize::run::TokenQa,
+    /// Split of the case.
+    pub split: String,
+    /// Samples kept.
+    pub samples: usize,
+    /// Packs.
+    pub packs: usize,
+    /// Samples dropped by curation.
+    pub samples_excluded: usize,
 }
 
 fn entry(root: &Path, family: &str, case_id: &str, version: u32, info: ShardInfo) -> ShardEntry {
@@ -532,6 +540,10 @@ pub fn build_case_with(
         shards,
         times,
         qa: tokens.qa.clone(),
+        split: split.into(),
+        samples: cs.samples.len(),
+        packs: packs.len(),
+        samples_excluded: cs.excluded.len(),
     })
 }
 

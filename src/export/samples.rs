@@ -635,6 +635,170 @@ pub fn write_sample_images(
 mod tests {
     use super::*;
 
+    fn fixture() -> PreparedCase {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/tiny");
+        super::super::build::prepare_case(&dir, &mut Default::default()).unwrap()
+    }
+
+    /// Ground truth: `fixtures/tiny/ground_truth/actions.json`.
+    fn truth_actions() -> Vec<serde_json::Value> {
+        let p =
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/tiny/ground_truth/actions.json");
+        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+    }
+
+    #[test]
+    fn samples_target_the_next_h_true_actions_and_see_only_the_past() {
+        let p = fixture();
+        let truth = truth_actions();
+        let t = Template::default_template();
+        for (horizon, shift_ms) in [(3usize, 0i64), (1, 0), (2, 150)] {
+            let opts = SampleOptions {
+                horizon,
+                shift_ns: shift_ms * 1_000_000,
+                ..SampleOptions::default()
+            };
+            let cs = case_samples(&p, &opts, &t, &[], false).unwrap();
+            assert_eq!(cs.samples.len(), truth.len(), "one sample per action");
+            let grid = &p.aligned.timeline.grid;
+            for s in &cs.samples {
+                let i = s.action_index;
+                // The target decodes to the true commands i..i+H within half a bin.
+                let acts = crate::tokenize::agt::parse_block(&s.target).unwrap();
+                assert_eq!(acts.len(), horizon.min(truth.len() - i));
+                for (k, a) in acts.iter().enumerate() {
+                    let g = &truth[i + k];
+                    let d = a.decode(Some(&p.tokens.anchor));
+                    assert_eq!(d.primitive, g["command"].as_str().unwrap());
+                    if let Some(ct) = d.target_ct_mm {
+                        for (c, want) in ct.iter().zip(g["target_mm"].as_array().unwrap()) {
+                            assert!((c - want.as_f64().unwrap()).abs() <= 0.125 + 1e-9);
+                        }
+                    }
+                    if let Some(depth) = d.depth_mm {
+                        assert!((depth - g["depth_mm"].as_f64().unwrap()).abs() <= 0.05 + 1e-9);
+                    }
+                }
+                // The window ends on the last step before the command's time minus Δt.
+                let cmd = truth[i]["t_ns"].as_i64().unwrap();
+                let end = grid.t(*s.window_steps.last().unwrap());
+                assert!(end < cmd - opts.shift_ns, "window ends before the command");
+                assert!(
+                    end >= cmd - opts.shift_ns - grid.step_ns,
+                    "and no earlier than a step"
+                );
+                assert_eq!(
+                    s.window_steps.len(),
+                    opts.window_blocks.min(s.window_steps.len())
+                );
+                assert!(
+                    s.window_steps
+                        .windows(2)
+                        .all(|w| w[1] - w[0] == opts.stride_steps)
+                );
+                // No action at or after the command is in the prompt: every <PREV> and the
+                // previous block name an action issued by the window's end.
+                let issued: Vec<String> = truth
+                    .iter()
+                    .zip(&p.tokens.actions)
+                    .filter(|(g, _)| g["t_ns"].as_i64().unwrap() <= end)
+                    .map(|(_, r)| r.text.clone())
+                    .collect();
+                let prev_block = s
+                    .prompt
+                    .rsplit("<AGT>")
+                    .next()
+                    .unwrap()
+                    .trim_end_matches("</AGT>");
+                assert!(
+                    prev_block == "<NA>" || issued.last() == Some(&prev_block.to_string()),
+                    "sample {i}: previous block {prev_block} is not the last issued action"
+                );
+                assert_eq!(s.prompt.matches("<image>").count(), s.images.len());
+                assert_eq!(s.grammar_root, p.tokens.actions[i].state.grammar_root());
+                crate::tokenize::grammar::accepts(
+                    crate::tokenize::grammar::StartState::from_rule_name(&s.grammar_root).unwrap(),
+                    &s.target,
+                )
+                .unwrap();
+            }
+        }
+    }
+
+    #[test]
+    fn packs_respect_the_budget_and_never_show_a_window_its_own_future() {
+        let p = fixture();
+        let t = Template::default_template();
+        let opts = SampleOptions::default();
+        let cs = case_samples(&p, &opts, &t, &[], false).unwrap();
+        for budget in [2048usize, 8192, 100_000] {
+            let packs = pack_samples(&cs.samples, &p.tokens.pit.text, opts.horizon, budget);
+            let mut seen = vec![0; cs.samples.len()];
+            for pk in &packs {
+                assert!(pk.tokens <= budget || pk.samples.len() == 1);
+                for w in pk.samples.windows(2) {
+                    let (a, b) = (&cs.samples[w[0]], &cs.samples[w[1]]);
+                    assert!(
+                        a.action_index + a.target_actions <= b.action_index,
+                        "window {} sees targets of window {}'s future",
+                        w[1],
+                        w[0]
+                    );
+                }
+                for (k, &j) in pk.samples.iter().enumerate() {
+                    seen[j] += 1;
+                    let (s0, s1) = pk.supervised[k];
+                    assert_eq!(&pk.text[s0..s1], cs.samples[j].target);
+                }
+                assert_eq!(pk.text.matches("<SEP>").count(), pk.samples.len() - 1);
+                assert_eq!(pk.text.matches("<PIT>").count(), 1, "PIT once per pack");
+            }
+            assert!(
+                seen.iter().all(|&n| n == 1),
+                "every sample in exactly one pack"
+            );
+        }
+    }
+
+    #[test]
+    fn curation_flags_exclude_exactly_the_windows_they_touch() {
+        let p = fixture();
+        let t = Template::default_template();
+        let opts = SampleOptions::default();
+        let all = case_samples(&p, &opts, &t, &[], false).unwrap();
+        let flag = StepFlag {
+            rule: "max_tracker_dropout_during_cut".into(),
+            first: 300,
+            last: 340,
+        };
+        let hit = |s: &Sample| s.window_steps[0] <= 340 && *s.window_steps.last().unwrap() >= 300;
+        let want: Vec<usize> = all
+            .samples
+            .iter()
+            .filter(|s| hit(s))
+            .map(|s| s.action_index)
+            .collect();
+        assert!(!want.is_empty());
+        let flagged = case_samples(&p, &opts, &t, std::slice::from_ref(&flag), false).unwrap();
+        let f: Vec<usize> = flagged
+            .samples
+            .iter()
+            .filter(|s| !s.qa_flags.is_empty())
+            .map(|s| s.action_index)
+            .collect();
+        assert_eq!(f, want);
+        let dropped = case_samples(&p, &opts, &t, &[flag], true).unwrap();
+        let d: Vec<usize> = dropped.excluded.iter().map(|e| e.action_index).collect();
+        assert_eq!(d, want);
+        assert_eq!(dropped.samples.len() + want.len(), all.samples.len());
+        assert!(
+            dropped
+                .excluded
+                .iter()
+                .all(|e| e.rules == ["max_tracker_dropout_during_cut"])
+        );
+    }
+
     #[test]
     fn the_default_template_is_valid_and_renders_every_placeholder() {
         let t = Template::default_template();
