@@ -131,6 +131,7 @@ pub enum Command {
         /// Print the report as JSON.
         #[arg(long)]
         json: bool,
+        /// Sample, template and split options.
         #[command(flatten)]
         dataset: DatasetArgs,
     },
