@@ -150,6 +150,10 @@ fn every_shard_opens_in_pyarrow_polars_and_duckdb_as_the_manifest_says() {
     assert!(text.contains("check_dataset: 14 shards"), "{text}");
     assert!(text.contains("3 readers, 0 problems"), "{text}");
     assert!(
+        text.contains("check_stats: 4 fields against numpy, 0 problems"),
+        "{text}"
+    );
+    assert!(
         text.contains("check_exports: ") && text.contains(" files, 0 problems"),
         "{text}"
     );

@@ -140,6 +140,9 @@ pub struct Manifest {
     /// Every other file (images, trainer exports, template), sorted by path.
     #[serde(default)]
     pub files: Vec<FileEntry>,
+    /// Per family and numeric field over every case: count, min, max, mean, std, q01, q99.
+    #[serde(default)]
+    pub stats: BTreeMap<String, BTreeMap<String, super::stats::FieldStats>>,
 }
 
 impl Manifest {
@@ -160,6 +163,7 @@ impl Manifest {
             case_info: BTreeMap::new(),
             split_sizes: BTreeMap::new(),
             files: Vec::new(),
+            stats: BTreeMap::new(),
         }
     }
 
@@ -378,6 +382,8 @@ pub fn build_case_with(
     let tl = &aligned.timeline;
     let tl_batch = super::timeline_shard::timeline_batch(tl)?;
     let tl_meta = super::timeline_shard::timeline_meta(tl, &id, &hash);
+    let mut sketches = super::stats::CaseSketches::new();
+    sketches.insert("timeline".into(), super::stats::batch_sketches(&tl_batch));
     let tl_info = write_shard(
         &dir("timeline")?,
         &tl_batch.schema(),
@@ -399,6 +405,9 @@ pub fn build_case_with(
         (ts::pit_spec(), ts::pit_batch(&id, tokens)?),
     ];
     for (spec, (schema, batch)) in families {
+        if spec.family != "pit" {
+            sketches.insert(spec.family.clone(), super::stats::batch_sketches(&batch));
+        }
         let image_opts = ParquetOptions {
             rows_per_group: if spec.family == "pit" {
                 8
@@ -458,6 +467,9 @@ pub fn build_case_with(
         (ss::frames_spec(), ss::frames_batch(&prepared, &frames)?, 16),
     ];
     for (spec, (schema, batch), rows_per_group) in training {
+        if spec.family != "frames" {
+            sketches.insert(spec.family.clone(), super::stats::batch_sketches(&batch));
+        }
         let info = write_shard(
             &dir(&spec.family)?,
             &schema,
@@ -503,6 +515,7 @@ pub fn build_case_with(
             "tibia": tokens.pit.tibia,
             "unknown_landmarks": tokens.pit.unknown_landmarks,
         },
+        "stats": sketches,
     });
     let rel = format!("cases/{id}.json");
     write_atomic(
@@ -632,9 +645,34 @@ fn update_manifest(
         manifest.files.push(FileEntry::of(dataset, rel, "")?);
     }
     manifest.files.sort_by(|a, b| a.path.cmp(&b.path));
+    manifest.stats = dataset_stats(dataset, &manifest)?;
     write_atomic(
         &manifest_path,
         (serde_json::to_string_pretty(&manifest).map_err(|e| Error::Config(e.to_string()))? + "\n")
             .as_bytes(),
     )
+}
+
+/// Merges the per-case sketches (`cases/<id>.json` `stats`) of every case in the manifest.
+fn dataset_stats(
+    dataset: &Path,
+    manifest: &Manifest,
+) -> Result<BTreeMap<String, BTreeMap<String, super::stats::FieldStats>>> {
+    #[derive(Deserialize)]
+    struct Record {
+        #[serde(default)]
+        stats: super::stats::CaseSketches,
+    }
+    let records: Vec<super::stats::CaseSketches> = manifest
+        .cases
+        .values()
+        .map(|rel| {
+            let p = dataset.join(rel);
+            let text = std::fs::read_to_string(&p).at(&p)?;
+            let r: Record = serde_json::from_str(&text)
+                .map_err(|e| Error::at_line(&p, e.line() as u64, e.to_string()))?;
+            Ok(r.stats)
+        })
+        .collect::<Result<_>>()?;
+    Ok(super::stats::merge_cases(&records))
 }

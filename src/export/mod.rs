@@ -9,6 +9,7 @@ pub mod sample_shards;
 pub mod samples;
 pub mod schema;
 pub mod splits;
+pub mod stats;
 pub mod timeline_shard;
 pub mod token_shards;
 pub mod trainer;

@@ -81,8 +81,54 @@ def main() -> int:
     print(
         f"check_dataset: {len(manifest['shards'])} shards, {total} rows, 3 readers, {len(problems)} problems"
     )
+    stat_problems = check_stats(root, manifest)
     export_problems = check_exports(root, manifest)
-    return 1 if problems or export_problems else 0
+    return 1 if problems or export_problems or stat_problems else 0
+
+
+def check_stats(root: Path, manifest: dict) -> list:
+    """The manifest's per-field statistics against numpy over the pooled shard columns."""
+    import numpy as np
+
+    problems = []
+    checked = 0
+    for family, field, index in [
+        ("timeline", "q_rad[0]", 0),
+        ("timeline", "blade_distance_mm", None),
+        ("timeline", "ee_translation_mm[2]", 2),
+        ("samples", "prompt_tokens", None),
+    ]:
+        col = field.split("[")[0]
+        values = []
+        for s in manifest["shards"]:
+            if s["family"] != family:
+                continue
+            c = pq.read_table(root / s["path"], columns=[col]).column(col).to_pylist()
+            for v in c:
+                if v is None:
+                    continue
+                values.append(v[index] if index is not None else v)
+        got = manifest["stats"][family][field]
+        v = np.array(values, dtype=float)
+        span = float(v.max() - v.min()) or 1.0
+        want = {
+            "count": len(v), "min": v.min(), "max": v.max(), "mean": v.mean(), "std": v.std(),
+        }
+        for k, w in want.items():
+            if abs(got[k] - w) > 1e-9 * max(1.0, abs(w)):
+                problems.append(f"stats {family}.{field}.{k} = {got[k]}, numpy {w}")
+        # Merged from 101-point sketches: within one percentile of rank of the pooled value.
+        for k, q in [("q01", 0.01), ("q99", 0.99)]:
+            lo, hi = np.quantile(v, [max(0.0, q - 0.01), min(1.0, q + 0.01)])
+            if not (lo - 1e-9 * span <= got[k] <= hi + 1e-9 * span):
+                problems.append(
+                    f"stats {family}.{field}.{k} = {got[k]}, numpy [{lo}, {hi}] at q ± 0.01"
+                )
+        checked += 1
+    for p in problems:
+        print("PROBLEM", p)
+    print(f"check_stats: {checked} fields against numpy, {len(problems)} problems")
+    return problems
 
 
 def check_exports(root: Path, manifest: dict) -> list:
