@@ -467,6 +467,10 @@ pub struct DatasetArgs {
     /// Drop the samples that curation rules flag (default: keep them, flagged).
     #[arg(long)]
     exclude_failing: bool,
+    /// Count sample and pack tokens with this Hugging Face tokenizer.json (default: the
+    /// documented estimate, docs/tokens.md §Samples).
+    #[arg(long)]
+    tokenizer: Option<PathBuf>,
 }
 
 impl DatasetArgs {
@@ -496,6 +500,9 @@ impl DatasetArgs {
             o.splits = crate::export::splits::SplitConfig::read(s)?;
         }
         o.exclude_failing = self.exclude_failing;
+        if let Some(t) = &self.tokenizer {
+            o.tokens = crate::export::samples::TokenCounter::from_file(t)?;
+        }
         Ok(o)
     }
 }

@@ -109,6 +109,8 @@ pub struct DatasetSettings {
     pub template_hash: String,
     /// Hash of the split configuration.
     pub split_config_hash: String,
+    /// How tokens were counted (`estimate` or the tokenizer.json's hash).
+    pub token_count: String,
 }
 
 /// `manifest.json`.
@@ -317,6 +319,8 @@ pub struct BuildOptions {
     pub splits: super::splits::SplitConfig,
     /// Drop (rather than flag) the samples curation rules fail.
     pub exclude_failing: bool,
+    /// How sample and pack tokens are counted.
+    pub tokens: super::samples::TokenCounter,
 }
 
 impl Default for BuildOptions {
@@ -327,6 +331,7 @@ impl Default for BuildOptions {
             template: super::samples::Template::default_template(),
             splits: Default::default(),
             exclude_failing: false,
+            tokens: Default::default(),
         }
     }
 }
@@ -347,6 +352,7 @@ impl BuildOptions {
                 .to_hex()
                 .to_string(),
             split_config_hash: self.splits.hash(),
+            token_count: self.tokens.label(),
         }
     }
 }
@@ -439,13 +445,15 @@ pub fn build_case_with(
         &options.template,
         &flags,
         options.exclude_failing,
+        &options.tokens,
     )?;
     let packs = pack_samples(
         &cs.samples,
         &tokens.pit.text,
         options.samples.horizon,
         options.samples.context_tokens,
-    );
+        &options.tokens,
+    )?;
     let mut pack_of = vec![0; cs.samples.len()];
     for (k, p) in packs.iter().enumerate() {
         for &j in &p.samples {
@@ -474,7 +482,7 @@ pub fn build_case_with(
             &dir(&spec.family)?,
             &schema,
             [Ok(batch)],
-            &ss::sample_meta(&spec, &id, &options.samples, &settings.template_hash),
+            &ss::sample_meta(&spec, &id, &options.samples, &settings),
             &ParquetOptions {
                 rows_per_group,
                 max_group_bytes: Some(64 << 20),

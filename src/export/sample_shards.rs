@@ -29,7 +29,7 @@ pub const FRAMES_SCHEMA_VERSION: u32 = 1;
 pub const KEY_SAMPLE_OPTIONS: &str = "arthrocut.sample_options";
 /// File metadata key: BLAKE3 of the instruction template.
 pub const KEY_TEMPLATE_HASH: &str = "arthrocut.template_hash";
-/// File metadata key: how token counts were made (`estimate`).
+/// File metadata key: how token counts were made (`estimate`, `tokenizer.json blake3:<hash>`).
 pub const KEY_TOKEN_COUNT: &str = "arthrocut.token_count";
 
 fn with_keys(mut s: ShardSchema, keys: &[&str]) -> ShardSchema {
@@ -367,7 +367,7 @@ pub fn sample_meta(
     spec: &ShardSchema,
     case_id: &str,
     opts: &SampleOptions,
-    template_hash: &str,
+    settings: &super::build::DatasetSettings,
 ) -> ShardMeta {
     let mut m = super::token_shards::token_meta(spec, case_id);
     let mut extra = BTreeMap::new();
@@ -378,10 +378,13 @@ pub fn sample_meta(
         );
     }
     if spec.metadata_keys.iter().any(|k| k == KEY_TEMPLATE_HASH) {
-        extra.insert(KEY_TEMPLATE_HASH.to_string(), template_hash.to_string());
+        extra.insert(
+            KEY_TEMPLATE_HASH.to_string(),
+            settings.template_hash.clone(),
+        );
     }
     if spec.metadata_keys.iter().any(|k| k == KEY_TOKEN_COUNT) {
-        extra.insert(KEY_TOKEN_COUNT.to_string(), "estimate".to_string());
+        extra.insert(KEY_TOKEN_COUNT.to_string(), settings.token_count.clone());
     }
     m.extra = extra;
     m

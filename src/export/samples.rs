@@ -206,6 +206,50 @@ impl TokenEstimate {
     }
 }
 
+/// How the tokens of samples and packs are counted: by [`TokenEstimate`], or with a real
+/// Hugging Face `tokenizer.json` (text; images are still counted as Qwen2.5-VL patches, the
+/// vision tokens are not in the text tokenizer).
+#[derive(Debug, Clone, Default)]
+pub enum TokenCounter {
+    /// [`TokenEstimate`].
+    #[default]
+    Estimate,
+    /// A loaded `tokenizer.json` and the BLAKE3 of its bytes.
+    Tokenizer(std::sync::Arc<tokenizers::Tokenizer>, String),
+}
+
+impl TokenCounter {
+    /// Loads a `tokenizer.json`.
+    pub fn from_file(path: &Path) -> Result<TokenCounter> {
+        let bytes = std::fs::read(path).at(path)?;
+        let t = tokenizers::Tokenizer::from_bytes(&bytes)
+            .map_err(|e| Error::invalid(path, format!("not a Hugging Face tokenizer.json: {e}")))?;
+        Ok(TokenCounter::Tokenizer(
+            std::sync::Arc::new(t),
+            blake3::hash(&bytes).to_hex()[..16].to_string(),
+        ))
+    }
+
+    /// `estimate`, or `tokenizer.json blake3:<hash>`: recorded in the shards' metadata.
+    pub fn label(&self) -> String {
+        match self {
+            TokenCounter::Estimate => "estimate".into(),
+            TokenCounter::Tokenizer(_, h) => format!("tokenizer.json blake3:{h}"),
+        }
+    }
+
+    /// Tokens of `text` (without image tags).
+    pub fn text(&self, text: &str) -> Result<usize> {
+        match self {
+            TokenCounter::Estimate => Ok(TokenEstimate.text(text)),
+            TokenCounter::Tokenizer(t, _) => t
+                .encode_fast(text, false)
+                .map(|e| e.len())
+                .map_err(|e| Error::Config(format!("tokenizer.json: {e}"))),
+        }
+    }
+}
+
 /// Qwen2.5-VL's `smart_resize` (factor 28, min 56² px, max 12,845,056 px): (height, width).
 fn smart_resize(h: f64, w: f64) -> (usize, usize) {
     const F: f64 = 28.0;
@@ -325,6 +369,7 @@ pub fn case_samples(
     template: &Template,
     flags: &[StepFlag],
     exclude: bool,
+    counter: &TokenCounter,
 ) -> Result<CaseSamples> {
     opts.check().map_err(Error::Config)?;
     let tl = &p.aligned.timeline;
@@ -434,8 +479,7 @@ pub fn case_samples(
                 SampleImage::Frame(_) => est.image(cw, ch),
             })
             .sum();
-        let tag_tokens = images.len() * est.text(&template.image);
-        let prompt_tokens = est.text(&prompt) - tag_tokens.min(est.text(&prompt)) + image_tokens;
+        let prompt_tokens = counter.text(&prompt.replace(&template.image, ""))? + image_tokens;
 
         // Auxiliary targets.
         let mut aux = AuxTargets {
@@ -478,7 +522,7 @@ pub fn case_samples(
             phase_plane,
             intent,
             images,
-            target_tokens: est.text(&target),
+            target_tokens: counter.text(&target)?,
             prompt,
             target,
             grammar_root: a.state.grammar_root(),
@@ -516,9 +560,9 @@ pub fn pack_samples(
     pit_text: &str,
     horizon: usize,
     budget: usize,
-) -> Vec<Pack> {
-    let est = TokenEstimate;
-    let pit_tokens = est.text(pit_text);
+    counter: &TokenCounter,
+) -> Result<Vec<Pack>> {
+    let pit_tokens = counter.text(pit_text)?;
     let mut packs = Vec::new();
     for chain in 0..horizon.max(1) {
         let mut cur: Option<Pack> = None;
@@ -556,7 +600,7 @@ pub fn pack_samples(
         packs.extend(cur);
     }
     packs.sort_by_key(|p| p.samples[0]);
-    packs
+    Ok(packs)
 }
 
 /// Relative path (from the dataset root) of a sample image file.
@@ -658,7 +702,7 @@ mod tests {
                 shift_ns: shift_ms * 1_000_000,
                 ..SampleOptions::default()
             };
-            let cs = case_samples(&p, &opts, &t, &[], false).unwrap();
+            let cs = case_samples(&p, &opts, &t, &[], false, &TokenCounter::Estimate).unwrap();
             assert_eq!(cs.samples.len(), truth.len(), "one sample per action");
             let grid = &p.aligned.timeline.grid;
             for s in &cs.samples {
@@ -730,9 +774,16 @@ mod tests {
         let p = fixture();
         let t = Template::default_template();
         let opts = SampleOptions::default();
-        let cs = case_samples(&p, &opts, &t, &[], false).unwrap();
+        let cs = case_samples(&p, &opts, &t, &[], false, &TokenCounter::Estimate).unwrap();
         for budget in [2048usize, 8192, 100_000] {
-            let packs = pack_samples(&cs.samples, &p.tokens.pit.text, opts.horizon, budget);
+            let packs = pack_samples(
+                &cs.samples,
+                &p.tokens.pit.text,
+                opts.horizon,
+                budget,
+                &TokenCounter::Estimate,
+            )
+            .unwrap();
             let mut seen = vec![0; cs.samples.len()];
             for pk in &packs {
                 assert!(pk.tokens <= budget || pk.samples.len() == 1);
@@ -765,7 +816,7 @@ mod tests {
         let p = fixture();
         let t = Template::default_template();
         let opts = SampleOptions::default();
-        let all = case_samples(&p, &opts, &t, &[], false).unwrap();
+        let all = case_samples(&p, &opts, &t, &[], false, &TokenCounter::Estimate).unwrap();
         let flag = StepFlag {
             rule: "max_tracker_dropout_during_cut".into(),
             first: 300,
@@ -779,7 +830,15 @@ mod tests {
             .map(|s| s.action_index)
             .collect();
         assert!(!want.is_empty());
-        let flagged = case_samples(&p, &opts, &t, std::slice::from_ref(&flag), false).unwrap();
+        let flagged = case_samples(
+            &p,
+            &opts,
+            &t,
+            std::slice::from_ref(&flag),
+            false,
+            &TokenCounter::Estimate,
+        )
+        .unwrap();
         let f: Vec<usize> = flagged
             .samples
             .iter()
@@ -787,7 +846,7 @@ mod tests {
             .map(|s| s.action_index)
             .collect();
         assert_eq!(f, want);
-        let dropped = case_samples(&p, &opts, &t, &[flag], true).unwrap();
+        let dropped = case_samples(&p, &opts, &t, &[flag], true, &TokenCounter::Estimate).unwrap();
         let d: Vec<usize> = dropped.excluded.iter().map(|e| e.action_index).collect();
         assert_eq!(d, want);
         assert_eq!(dropped.samples.len() + want.len(), all.samples.len());
@@ -830,6 +889,95 @@ mod tests {
         let mut no_intent = t.clone();
         no_intent.intent.remove("tibial");
         assert!(no_intent.check().unwrap_err().contains("intent.tibial"));
+    }
+
+    /// A byte-level BPE tokenizer.json without merges (one token per byte) whose added tokens
+    /// are the registry's: a sample's text then costs exactly one token per registry token
+    /// plus one per other byte.
+    fn byte_tokenizer(dir: &Path) -> std::path::PathBuf {
+        use tokenizers::models::bpe::BPE;
+        use tokenizers::pre_tokenizers::byte_level::ByteLevel;
+        use tokenizers::{AddedToken, Tokenizer};
+        let mut alphabet: Vec<char> = ByteLevel::alphabet().into_iter().collect();
+        alphabet.sort_unstable();
+        let vocab: tokenizers::models::bpe::Vocab = alphabet
+            .iter()
+            .enumerate()
+            .map(|(i, c)| (c.to_string(), i as u32))
+            .collect();
+        let bpe = BPE::builder()
+            .vocab_and_merges(vocab, vec![])
+            .build()
+            .unwrap();
+        let mut t = Tokenizer::new(bpe);
+        t.with_pre_tokenizer(Some(ByteLevel::new(false, true, false)));
+        let added: Vec<AddedToken> = crate::tokenize::registry::all_tokens()
+            .into_iter()
+            .map(|s| AddedToken::from(s, false))
+            .collect();
+        t.add_tokens(&added);
+        let p = dir.join("tokenizer.json");
+        t.save(&p, false).unwrap();
+        p
+    }
+
+    #[test]
+    fn a_real_tokenizer_json_counts_the_prompt_exactly() {
+        let dir = std::env::temp_dir().join(format!("arthrocut-tok-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let counter = TokenCounter::from_file(&byte_tokenizer(&dir)).unwrap();
+        assert!(counter.label().starts_with("tokenizer.json blake3:"));
+        assert_eq!(
+            counter
+                .text("<AGT><CUT><PLANE_tibial><DEPTH_0400></AGT>")
+                .unwrap(),
+            5
+        );
+        assert_eq!(
+            counter.text("Task: cut.").unwrap(),
+            10,
+            "one token per byte"
+        );
+        let p = fixture();
+        let t = Template::default_template();
+        let opts = SampleOptions::default();
+        let cs = case_samples(&p, &opts, &t, &[], false, &counter).unwrap();
+        let est = TokenEstimate;
+        for s in &cs.samples {
+            let text = s.prompt.replace(&t.image, "");
+            let (mut registry, mut token_bytes, mut rest) = (0, 0, text.as_str());
+            while let Some(i) = rest.find('<') {
+                let j = rest[i..].find('>').unwrap();
+                registry += 1;
+                token_bytes += j + 1;
+                rest = &rest[i + j + 1..];
+            }
+            let other = text.len() - token_bytes;
+            let images: usize = s
+                .images
+                .iter()
+                .map(|im| match im {
+                    SampleImage::KeyView(_) => est.image(128, 128),
+                    SampleImage::Frame(_) => {
+                        let c = &p.streams.rgbd.as_ref().unwrap().1.calibration.color;
+                        est.image(c.width, c.height)
+                    }
+                })
+                .sum();
+            assert_eq!(
+                s.prompt_tokens,
+                registry + other + images,
+                "sample {}",
+                s.index
+            );
+        }
+        std::fs::remove_dir_all(&dir).ok();
+        let bad =
+            std::env::temp_dir().join(format!("arthrocut-badtok-{}.json", std::process::id()));
+        std::fs::write(&bad, "{\"model\": 3}").unwrap();
+        let e = TokenCounter::from_file(&bad).unwrap_err().to_string();
+        assert!(e.contains("not a Hugging Face tokenizer.json"), "{e}");
+        std::fs::remove_file(&bad).ok();
     }
 
     #[test]
