@@ -1756,6 +1756,13 @@ fn split_points(path: &Path, header_end: u64, len: u64, parts: usize) -> Result<
     Ok(points)
 }
 
+/// Reserves `more` in a column the plan fills (left empty otherwise).
+fn reserve_if_used<T>(v: &mut Vec<T>, more: usize) {
+    if !v.is_empty() {
+        v.reserve_exact(more);
+    }
+}
+
 /// Concatenates parts into the stream, checking time order across part boundaries.
 fn assemble(
     path: &Path,
@@ -1769,7 +1776,7 @@ fn assemble(
         ..Default::default()
     };
     let rows: usize = parts.iter().map(|p| p.t.len()).sum();
-    let single = parts.len() == 1;
+    let mut first = true;
     let mut line_base = 0u64;
     let mut prev: Option<(i64, u64)> = None;
     for mut p in parts {
@@ -1794,7 +1801,12 @@ fn assemble(
             prev = Some((tl, line_base + p.last_row_line));
         }
         line_base += p.lines;
-        if single {
+        if first {
+            // The first part's columns become the stream's, grown in place for the rest
+            // (a large block is remapped, not copied): only the later parts are copied.
+            first = false;
+            let rest = rows - p.t.len();
+            let j = plan.joints;
             out.t_dev_ns = std::mem::take(&mut p.t);
             out.q_rad = std::mem::take(&mut p.q);
             out.qd_rad_s = std::mem::take(&mut p.qd);
@@ -1802,11 +1814,16 @@ fn assemble(
             out.tcp_rotation_wxyz = std::mem::take(&mut p.rot);
             out.tcp_translation_mm = std::mem::take(&mut p.pos);
             out.digital_out = std::mem::take(&mut p.dout);
-        } else {
-            if out.t_dev_ns.capacity() == 0 {
-                out.t_dev_ns.reserve(rows);
-                out.q_rad.reserve(rows * plan.joints);
+            if rest > 0 {
+                out.t_dev_ns.reserve_exact(rest);
+                out.q_rad.reserve_exact(rest * j);
+                reserve_if_used(&mut out.qd_rad_s, rest * j);
+                reserve_if_used(&mut out.tau_nm, rest * j);
+                reserve_if_used(&mut out.tcp_rotation_wxyz, rest);
+                reserve_if_used(&mut out.tcp_translation_mm, rest);
+                reserve_if_used(&mut out.digital_out, rest);
             }
+        } else {
             out.t_dev_ns.extend_from_slice(&p.t);
             out.q_rad.extend_from_slice(&p.q);
             out.qd_rad_s.extend_from_slice(&p.qd);
