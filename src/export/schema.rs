@@ -307,10 +307,10 @@ impl ShardSchema {
     /// [`ShardSchema::parameters`]).
     pub fn bind(mut self, name: &str, value: usize) -> ShardSchema {
         for f in &mut self.fields {
-            if let FieldType::Float64List(len @ ListLen::Param(_)) = &mut f.data_type {
-                if matches!(len, ListLen::Param(p) if p == name) {
-                    *len = ListLen::Fixed(value);
-                }
+            if let FieldType::Float64List(len @ ListLen::Param(_)) = &mut f.data_type
+                && matches!(len, ListLen::Param(p) if p == name)
+            {
+                *len = ListLen::Fixed(value);
             }
         }
         self.parameters.remove(name);
@@ -366,21 +366,21 @@ pub fn check(
             problems.push(SchemaProblem::MissingMetadata { key: key.clone() });
         }
     }
-    if let Some(found) = kv.get(KEY_SHARD) {
-        if found != &spec.family {
-            problems.push(SchemaProblem::WrongFamily {
-                expected: spec.family.clone(),
-                found: found.clone(),
-            });
-        }
+    if let Some(found) = kv.get(KEY_SHARD)
+        && found != &spec.family
+    {
+        problems.push(SchemaProblem::WrongFamily {
+            expected: spec.family.clone(),
+            found: found.clone(),
+        });
     }
-    if let Some(found) = kv.get(KEY_SCHEMA_VERSION) {
-        if found.parse::<u32>() != Ok(spec.version) {
-            problems.push(SchemaProblem::WrongSchemaVersion {
-                expected: spec.version,
-                found: found.clone(),
-            });
-        }
+    if let Some(found) = kv.get(KEY_SCHEMA_VERSION)
+        && found.parse::<u32>() != Ok(spec.version)
+    {
+        problems.push(SchemaProblem::WrongSchemaVersion {
+            expected: spec.version,
+            found: found.clone(),
+        });
     }
     let mut bound = spec.clone();
     for name in spec.parameters.keys() {

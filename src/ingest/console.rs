@@ -267,13 +267,13 @@ pub fn read_console_from(mut reader: impl BufRead, path: &Path) -> Result<Consol
             continue;
         }
         let (t_ns, seq, event) = parse_line(text).map_err(bad)?;
-        if let Some(prev) = log.events.last() {
-            if t_ns < prev.t_ns {
-                return Err(bad(format!(
-                    "t_ns {t_ns} is before t_ns {} of line {}: events must be in time order",
-                    prev.t_ns, prev.line
-                )));
-            }
+        if let Some(prev) = log.events.last()
+            && t_ns < prev.t_ns
+        {
+            return Err(bad(format!(
+                "t_ns {t_ns} is before t_ns {} of line {}: events must be in time order",
+                prev.t_ns, prev.line
+            )));
         }
         let expected = log.events.last().map_or(0, |p| p.seq.saturating_add(1));
         if seq != expected {

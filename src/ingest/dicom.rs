@@ -311,10 +311,10 @@ fn read_header(path: &Path) -> Result<Option<Vec<SliceHeader>>> {
             return Ok(Some(v));
         }
         for group in [per_frame.get(frame).copied(), shared] {
-            if let Some(item) = in_group(group, seq) {
-                if let Some(v) = floats(path, item, tag, n)? {
-                    return Ok(Some(v));
-                }
+            if let Some(item) = in_group(group, seq)
+                && let Some(v) = floats(path, item, tag, n)?
+            {
+                return Ok(Some(v));
             }
         }
         Ok(None)

@@ -1039,7 +1039,7 @@ mod tests {
         vec![0, 1, 0, 0]
     }
     fn pad(b: &mut Vec<u8>, n: usize) {
-        while (b.len() - 4) % n != 0 {
+        while !(b.len() - 4).is_multiple_of(n) {
             b.push(0);
         }
     }

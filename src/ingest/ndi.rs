@@ -370,7 +370,7 @@ fn parse_header(path: &Path, line_no: u64, line: &[u8]) -> Result<Layout> {
             )));
         }
         let marker_cols = markers_from.map_or(0, |m0| end.saturating_sub(m0));
-        if marker_cols % 4 != 0 {
+        if !marker_cols.is_multiple_of(4) {
             return Err(err(format!(
                 "NDI header, tool {name}: the last marker group is incomplete \
                  ({marker_cols} marker columns, not a multiple of 4)"

@@ -701,13 +701,13 @@ impl NiftiHeader {
         let mut warnings = Vec::new();
         let mut ras = if self.sform_code > 0 {
             let m = self.sform_ras()?;
-            if self.qform_code > 0 {
-                if let Err(e) = self.qform_ras(&mut Vec::new()) {
-                    warnings.push(format!(
-                        "qform ignored (sform used); it is invalid: header field {}: {}",
-                        e.field, e.message
-                    ));
-                }
+            if self.qform_code > 0
+                && let Err(e) = self.qform_ras(&mut Vec::new())
+            {
+                warnings.push(format!(
+                    "qform ignored (sform used); it is invalid: header field {}: {}",
+                    e.field, e.message
+                ));
             }
             m
         } else if self.qform_code > 0 {

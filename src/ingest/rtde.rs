@@ -1313,10 +1313,10 @@ impl RowParser<'_> {
             Some(b'\r') => len - 1,
             _ => len,
         };
-        if l > 0 {
-            if let Some((t, dout)) = self.fast_row(tail, l) {
-                return self.commit(t, dout, rel_line);
-            }
+        if l > 0
+            && let Some((t, dout)) = self.fast_row(tail, l)
+        {
+            return self.commit(t, dout, rel_line);
         }
         self.row(tail.get(..len).unwrap_or(tail), rel_line, false)
     }
@@ -1773,22 +1773,22 @@ fn assemble(
     let mut line_base = 0u64;
     let mut prev: Option<(i64, u64)> = None;
     for mut p in parts {
-        if let (Some((pt, pl)), Some(&t0)) = (prev, p.t.first()) {
-            if t0 <= pt {
-                let what = if t0 == pt {
-                    "duplicate timestamp"
-                } else {
-                    "timestamp goes backwards"
-                };
-                let line = line_base + p.first_row_line;
-                return Err(PartError {
-                    rel_line: line,
-                    message: format!(
-                        "{what}: {t0} ns is not after {pt} ns (the row {} line(s) before)",
-                        line - pl
-                    ),
-                });
-            }
+        if let (Some((pt, pl)), Some(&t0)) = (prev, p.t.first())
+            && t0 <= pt
+        {
+            let what = if t0 == pt {
+                "duplicate timestamp"
+            } else {
+                "timestamp goes backwards"
+            };
+            let line = line_base + p.first_row_line;
+            return Err(PartError {
+                rel_line: line,
+                message: format!(
+                    "{what}: {t0} ns is not after {pt} ns (the row {} line(s) before)",
+                    line - pl
+                ),
+            });
         }
         if let Some(&tl) = p.t.last() {
             prev = Some((tl, line_base + p.last_row_line));
@@ -1993,15 +1993,15 @@ mod tests {
             }
             // Timestamps and integers.
             let text = format!("{cell} {}", " ".repeat(40));
-            if let Some((ns, e, _)) = time_cell(text.as_bytes(), 0, 9) {
-                if e == cell.len() {
-                    assert_eq!(Ok(ns), parse_time_ns(cell.as_bytes(), 9), "{cell:?}");
-                }
+            if let Some((ns, e, _)) = time_cell(text.as_bytes(), 0, 9)
+                && e == cell.len()
+            {
+                assert_eq!(Ok(ns), parse_time_ns(cell.as_bytes(), 9), "{cell:?}");
             }
-            if let Some((v, e, _)) = uint_cell(text.as_bytes(), 0) {
-                if e == cell.len() {
-                    assert_eq!(Ok(v as u64), cell.parse::<u64>(), "{cell:?}");
-                }
+            if let Some((v, e, _)) = uint_cell(text.as_bytes(), 0)
+                && e == cell.len()
+            {
+                assert_eq!(Ok(v as u64), cell.parse::<u64>(), "{cell:?}");
             }
         }
         assert!(taken > 50_000, "{taken}");
@@ -2069,7 +2069,7 @@ mod tests {
             let s: Vec<u8> = (0..len)
                 .map(|k| {
                     let r = rng.rotate_left(k as u32 * 5);
-                    if r % 3 == 0 {
+                    if r.is_multiple_of(3) {
                         alphabet[(r >> 8) as usize % alphabet.len()]
                     } else {
                         b'0' + (r >> 16) as u8 % 10

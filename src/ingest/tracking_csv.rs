@@ -195,10 +195,10 @@ pub fn write_tracking_csv(log: &TrackingLog, path: &Path) -> Result<()> {
     loop {
         let mut best: Option<(i64, usize)> = None;
         for (ti, tool) in log.tools.iter().enumerate() {
-            if let Some(&t) = next.get(ti).and_then(|&k| tool.t_dev_ns.get(k)) {
-                if best.is_none_or(|(bt, _)| t < bt) {
-                    best = Some((t, ti));
-                }
+            if let Some(&t) = next.get(ti).and_then(|&k| tool.t_dev_ns.get(k))
+                && best.is_none_or(|(bt, _)| t < bt)
+            {
+                best = Some((t, ti));
             }
         }
         let Some((t, ti)) = best else { break };

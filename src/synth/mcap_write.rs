@@ -414,7 +414,7 @@ mod tests {
         }
         fn take(&mut self, n: usize) -> &'a [u8] {
             // Alignment relative to the body start (offset 4).
-            while (self.pos - 4) % n != 0 {
+            while !(self.pos - 4).is_multiple_of(n) {
                 assert_eq!(self.b[self.pos], 0, "padding must be zero");
                 self.pos += 1;
             }

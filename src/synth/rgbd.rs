@@ -84,11 +84,11 @@ impl Scene<'_> {
                     let o = anat_from_camera.translation.vector;
                     let d = anat_from_camera.rotation * dir_cam;
                     for part in self.anatomy.parts.iter().filter(|p| p.structure == *s) {
-                        if let Some((t, n)) = part.shape.intersect(&o, &d) {
-                            if best.is_none_or(|b| t < b.0) {
-                                let n_cam = anat_from_camera.rotation.inverse() * n;
-                                best = Some((t, n_cam, BONE_RGB));
-                            }
+                        if let Some((t, n)) = part.shape.intersect(&o, &d)
+                            && best.is_none_or(|b| t < b.0)
+                        {
+                            let n_cam = anat_from_camera.rotation.inverse() * n;
+                            best = Some((t, n_cam, BONE_RGB));
                         }
                     }
                 }
