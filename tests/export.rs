@@ -374,3 +374,347 @@ fn validate_detects_corruption_drift_bad_images_and_grammar_invalid_targets() {
     );
     assert!(r.stderr.contains("problems"), "{}", r.stderr);
 }
+
+// ---- build-all (issue 7): many cases, shards of a list, locking, skipping, failures ----
+
+/// Three tiny cases with distinct ids (seeds 11, 12, 13) under one root, made once per test
+/// binary; tests that change a case copy the root first.
+fn three_cases() -> &'static Path {
+    static ROOT: std::sync::OnceLock<(tempfile::TempDir, std::path::PathBuf)> =
+        std::sync::OnceLock::new();
+    let (_, root) = ROOT.get_or_init(|| {
+        let dir = tempdir();
+        let root = dir.path().join("cases");
+        std::fs::create_dir_all(&root).unwrap();
+        for seed in ["11", "12", "13"] {
+            synth_case(&root, &format!("case-{seed}"), "tiny", seed, false);
+        }
+        (dir, root)
+    });
+    root
+}
+
+fn build_all(root: &Path, out: &Path, extra: &[&str]) -> Run {
+    let mut args = vec![
+        "build-all",
+        root.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    arthrocut(&args)
+}
+
+fn manifest(ds: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(ds.join("manifest.json")).unwrap()).unwrap()
+}
+
+/// `status` of every case in a `build-all --json` summary, by case folder name.
+fn statuses(stdout: &str) -> Vec<(String, String)> {
+    let v: serde_json::Value = serde_json::from_str(stdout).unwrap();
+    v["cases"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| {
+            let dir = Path::new(c["case_dir"].as_str().unwrap());
+            (
+                dir.file_name().unwrap().to_string_lossy().into_owned(),
+                c["status"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn build_all_with_two_jobs_gives_the_bytes_of_building_each_case_alone() {
+    let root = three_cases();
+    let dir = tempdir();
+    let all = dir.path().join("all");
+    let r = build_all(root, &all, &["--jobs", "2", "--json"]);
+    assert!(r.ok, "{}{}", r.stdout, r.stderr);
+    let st = statuses(&r.stdout);
+    assert_eq!(st.len(), 3);
+    assert!(st.iter().all(|(_, s)| s == "built"), "{st:?}");
+    let m = manifest(&all);
+    let ids: Vec<&String> = m["cases"].as_object().unwrap().keys().collect();
+    assert_eq!(ids.len(), 3, "distinct case ids: {m}");
+    assert_eq!(m["inputs"].as_object().unwrap().len(), 3, "{m}");
+    // Each case alone into its own dataset: the same shard and record bytes.
+    for case in tree_dirs(root) {
+        let alone = dir
+            .path()
+            .join(format!("alone-{}", case.file_name().unwrap().display()));
+        assert!(build(&case, &alone).ok);
+        for f in tree(&alone) {
+            if f.starts_with("shards") || f.starts_with("cases") {
+                assert!(
+                    std::fs::read(alone.join(&f)).unwrap() == std::fs::read(all.join(&f)).unwrap(),
+                    "{} differs",
+                    f.display()
+                );
+            }
+        }
+    }
+    // One after the other into one dataset: the same tree, manifest included.
+    let seq = dir.path().join("seq");
+    for case in tree_dirs(root) {
+        assert!(build(&case, &seq).ok);
+    }
+    assert_same_tree(&all, &seq);
+    assert_consistent(&all);
+    // The human summary ends with the stage table and the wall time.
+    let again = build_all(root, &all, &["--jobs", "2", "--force"]);
+    assert!(again.ok, "{}", again.stderr);
+    for want in [
+        "built 3, skipped 0, failed 0",
+        "stage",
+        "ingest",
+        "export",
+        "wall",
+    ] {
+        assert!(again.stdout.contains(want), "{want}: {}", again.stdout);
+    }
+    assert_same_tree(&all, &seq);
+}
+
+/// The case folders directly under `root`, sorted.
+fn tree_dirs(root: &Path) -> Vec<std::path::PathBuf> {
+    let mut v: Vec<_> = std::fs::read_dir(root)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.join("case.toml").is_file())
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn two_shard_processes_building_into_one_dataset_keep_every_case() {
+    let root = three_cases();
+    let dir = tempdir();
+    for attempt in 0..4 {
+        let ds = dir.path().join(format!("ds{attempt}"));
+        let children: Vec<_> = ["0/2", "1/2"]
+            .into_iter()
+            .map(|shard| {
+                Command::new(env!("CARGO_BIN_EXE_arthrocut"))
+                    .args([
+                        "build-all",
+                        root.to_str().unwrap(),
+                        "--out",
+                        ds.to_str().unwrap(),
+                        "--shard",
+                        shard,
+                        "--jobs",
+                        "1",
+                        "--json",
+                    ])
+                    .stdout(Stdio::piped())
+                    .stderr(Stdio::piped())
+                    .spawn()
+                    .unwrap()
+            })
+            .collect();
+        let mut built = 0;
+        for child in children {
+            let out = child.wait_with_output().unwrap();
+            let stdout = String::from_utf8_lossy(&out.stdout);
+            assert!(
+                out.status.success(),
+                "{stdout}{}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+            built += statuses(&stdout).len();
+        }
+        assert_eq!(built, 3, "shards 0/2 and 1/2 split the three cases");
+        let m = manifest(&ds);
+        assert_eq!(
+            m["cases"].as_object().unwrap().len(),
+            3,
+            "attempt {attempt}: {m}"
+        );
+        assert_eq!(
+            m["inputs"].as_object().unwrap().len(),
+            3,
+            "attempt {attempt}: {m}"
+        );
+        assert_eq!(
+            m["shards"].as_array().unwrap().len(),
+            12,
+            "attempt {attempt}"
+        );
+        assert_consistent(&ds);
+    }
+    let bad = build_all(root, &dir.path().join("bad"), &["--shard", "2/2"]);
+    assert!(!bad.ok);
+    assert!(bad.stderr.contains("I must be below N"), "{}", bad.stderr);
+}
+
+#[test]
+fn a_second_build_all_skips_up_to_date_cases_and_rebuilds_a_changed_one() {
+    let dir = tempdir();
+    let root = dir.path().join("cases");
+    copy_dir(three_cases(), &root);
+    let ds = dir.path().join("ds");
+    let first = build_all(&root, &ds, &["--json"]);
+    assert!(first.ok, "{}", first.stderr);
+    let before = manifest(&ds);
+    let second = build_all(&root, &ds, &["--json"]);
+    assert!(second.ok, "{}", second.stderr);
+    assert!(
+        statuses(&second.stdout).iter().all(|(_, s)| s == "skipped"),
+        "{}",
+        second.stdout
+    );
+    assert_eq!(manifest(&ds), before);
+    // A single build skips too, unless --force.
+    let one = root.join("case-12");
+    let r = build(&one, &ds);
+    assert!(r.ok && r.stdout.contains("up to date"), "{}", r.stdout);
+    let r = arthrocut(&[
+        "build",
+        one.to_str().unwrap(),
+        "--out",
+        ds.to_str().unwrap(),
+        "--force",
+    ]);
+    assert!(r.ok && r.stdout.contains("stages: ingest"), "{}", r.stdout);
+    assert_eq!(
+        manifest(&ds),
+        before,
+        "a forced rebuild gives the same manifest"
+    );
+
+    // Changing an input (a comment in case.toml) rebuilds that case only.
+    let toml = one.join("case.toml");
+    let mut text = std::fs::read_to_string(&toml).unwrap();
+    text.push_str("# touched\n");
+    std::fs::write(&toml, text).unwrap();
+    let third = build_all(&root, &ds, &["--json"]);
+    assert!(third.ok, "{}", third.stderr);
+    let st = statuses(&third.stdout);
+    assert_eq!(
+        st,
+        [
+            ("case-11".to_string(), "skipped".to_string()),
+            ("case-12".into(), "built".into()),
+            ("case-13".into(), "skipped".into()),
+        ]
+    );
+    // A listed shard that no longer matches its checksum makes the case stale too;
+    // ground_truth/ is not an input.
+    let m = manifest(&ds);
+    let tl = m["shards"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| {
+            s["family"] == "timeline"
+                && s["path"].as_str().unwrap().contains(
+                    m["cases"]
+                        .as_object()
+                        .unwrap()
+                        .keys()
+                        .next()
+                        .unwrap()
+                        .as_str(),
+                )
+        })
+        .unwrap()["path"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    std::fs::write(ds.join(&tl), b"not parquet").unwrap();
+    for c in tree_dirs(&root) {
+        std::fs::write(c.join("ground_truth/extra.txt"), b"x").unwrap();
+    }
+    let fourth = build_all(&root, &ds, &["--json"]);
+    assert!(fourth.ok, "{}", fourth.stderr);
+    let built: Vec<_> = statuses(&fourth.stdout)
+        .into_iter()
+        .filter(|(_, s)| s == "built")
+        .collect();
+    assert_eq!(built.len(), 1, "{}", fourth.stdout);
+    assert_consistent(&ds);
+}
+
+#[test]
+fn a_bad_case_among_good_ones_is_reported_and_the_good_ones_are_built() {
+    let dir = tempdir();
+    let root = dir.path().join("cases");
+    std::fs::create_dir_all(&root).unwrap();
+    let src = three_cases();
+    copy_dir(&src.join("case-11"), &root.join("a-good"));
+    copy_dir(&src.join("case-12"), &root.join("c-good"));
+    // A case whose tracking file is gone (another id, so it is not a duplicate).
+    let missing = root.join("b-missing");
+    copy_dir(&src.join("case-13"), &missing);
+    std::fs::remove_file(missing.join("tracking/ndi_track.csv")).unwrap();
+    // A case.toml that does not parse, and a second folder with an id already listed.
+    std::fs::create_dir_all(root.join("d-garbage")).unwrap();
+    std::fs::write(root.join("d-garbage/case.toml"), "format_version = [").unwrap();
+    copy_dir(&src.join("case-11"), &root.join("e-duplicate"));
+    let ds = dir.path().join("ds");
+    let r = build_all(&root, &ds, &["--jobs", "2", "--json"]);
+    assert!(!r.ok, "{}", r.stdout);
+    assert!(r.stderr.contains("3 of 5 cases failed"), "{}", r.stderr);
+    let v: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
+    let st = statuses(&r.stdout);
+    assert_eq!(
+        st.iter().map(|(_, s)| s.as_str()).collect::<Vec<_>>(),
+        ["built", "failed", "built", "failed", "failed"],
+        "{st:?}"
+    );
+    let errors: Vec<&str> = v["cases"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|c| c["error"].as_str())
+        .collect();
+    assert!(errors[0].contains("ndi_track.csv"), "{errors:?}");
+    assert!(errors[1].contains("case.toml"), "{errors:?}");
+    assert!(
+        errors[2].contains("a-good") && errors[2].contains("also the id"),
+        "{errors:?}"
+    );
+    assert_eq!(manifest(&ds)["cases"].as_object().unwrap().len(), 2);
+    assert_consistent(&ds);
+    // The human summary lists the failures.
+    let h = build_all(&root, &ds, &[]);
+    assert!(!h.ok);
+    assert!(
+        h.stdout.contains("FAILED") && h.stdout.contains("b-missing"),
+        "{}",
+        h.stdout
+    );
+    assert!(
+        h.stdout.contains("built 0, skipped 2, failed 3"),
+        "{}",
+        h.stdout
+    );
+}
+
+/// `cargo test --test export -- --ignored --nocapture bench_build_all`: wall time and CPU
+/// use of `build-all --jobs 2` over four small cases (set ARTHROCUT_BENCH_PROFILE=tiny for a
+/// quick run).
+#[test]
+#[ignore]
+fn bench_build_all_two_jobs() {
+    let profile = std::env::var("ARTHROCUT_BENCH_PROFILE").unwrap_or_else(|_| "small".into());
+    let dir = tempdir();
+    let root = dir.path().join("cases");
+    std::fs::create_dir_all(&root).unwrap();
+    for seed in ["21", "22", "23", "24"] {
+        synth_case(&root, &format!("case-{seed}"), &profile, seed, false);
+    }
+    for jobs in ["1", "2"] {
+        let ds = dir.path().join(format!("ds-{jobs}"));
+        let r = build_all(&root, &ds, &["--jobs", jobs]);
+        assert!(r.ok, "{}", r.stderr);
+        eprintln!(
+            "build-all --jobs {jobs} over 4 {profile} cases:\n{}",
+            r.stdout
+        );
+    }
+}

@@ -13,6 +13,8 @@ use crate::ingest::case::CaseManifest;
 use crate::ingest::case_streams::{Case, read_streams};
 use crate::synth::{self, Profile, SynthOptions, SynthReport};
 
+mod build_all;
+
 /// Seed of the embedded default case that `demo` generates.
 pub const DEMO_SEED: u64 = 20_261_214;
 
@@ -129,6 +131,33 @@ pub enum Command {
         #[arg(long)]
         out: PathBuf,
         /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
+        /// Rebuild even when the dataset holds the case's outputs for these inputs.
+        #[arg(long)]
+        force: bool,
+    },
+    /// Build many cases into one dataset: every case folder under ROOT (subfolders with a
+    /// case.toml) or listed in a file, several at once; cases already up to date are
+    /// skipped; a failed case is reported and the others go on (exit status 1 if any failed).
+    BuildAll {
+        /// Folder of case folders, or a text file of case folders (one per line, `#`
+        /// comments; relative to the file).
+        root_or_list: PathBuf,
+        /// Dataset folder (shared by every shard).
+        #[arg(long)]
+        out: PathBuf,
+        /// Cases built at once [default: available cores].
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// Build only part I of N (0-based): the cases whose index mod N is I, e.g. a Slurm
+        /// array task's `$SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT`.
+        #[arg(long, value_name = "I/N")]
+        shard: Option<crate::export::build_all::Shard>,
+        /// Rebuild cases that are up to date.
+        #[arg(long)]
+        force: bool,
+        /// Print a JSON summary (per case: status, stage times, error) on stdout.
         #[arg(long)]
         json: bool,
     },
@@ -276,7 +305,20 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Demo { dir } => demo(dir),
         Command::Tokenize { case, out } => tokenize(&case, &out),
-        Command::Build { case, out, json } => build(&case, &out, json),
+        Command::Build {
+            case,
+            out,
+            json,
+            force,
+        } => build(&case, &out, json, force),
+        Command::BuildAll {
+            root_or_list,
+            out,
+            jobs,
+            shard,
+            force,
+            json,
+        } => build_all::build_all_command(&root_or_list, &out, jobs, shard, force, json),
         Command::Validate { dataset, json } => validate(&dataset, json),
         Command::Schemas { out } => {
             for p in crate::export::schema::write_shard_schemas(&out)? {
@@ -383,7 +425,7 @@ fn demo(dir: PathBuf) -> anyhow::Result<()> {
             .with_context(|| format!("removing the previous demo dataset {}", dataset.display()))?;
     }
     println!("\nbuild (ingest → align → tokenize → export):");
-    build(&case, &dataset, false)?;
+    build(&case, &dataset, false, false)?;
     println!("\nvalidate:");
     validate(&dataset, false)?;
     println!(
@@ -424,9 +466,33 @@ fn validate(dataset: &std::path::Path, json: bool) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn build(case: &std::path::Path, dataset: &std::path::Path, json: bool) -> anyhow::Result<()> {
+fn build(
+    case: &std::path::Path,
+    dataset: &std::path::Path,
+    json: bool,
+    force: bool,
+) -> anyhow::Result<()> {
+    use crate::export::build_all::{CaseBuild, build_or_skip};
     let t = Instant::now();
-    let r = crate::export::build::build_case(case, dataset)?;
+    let spinner = build_all::progress(None);
+    let stage = |s: &'static str| spinner.set_message(format!("{}: {s}", case.display()));
+    let built = build_or_skip(case, dataset, force, &stage);
+    spinner.finish_and_clear();
+    let r = match built? {
+        (CaseBuild::Built(r), _) => r,
+        (CaseBuild::UpToDate { case_id }, _) => {
+            if json {
+                let v = serde_json::json!({ "case_id": case_id, "status": "skipped" });
+                println!("{}", serde_json::to_string_pretty(&v)?);
+            } else {
+                println!(
+                    "case {case_id} → {}: up to date (use --force to rebuild)",
+                    dataset.display()
+                );
+            }
+            return Ok(());
+        }
+    };
     if json {
         println!("{}", serde_json::to_string_pretty(&r)?);
         return Ok(());

@@ -75,6 +75,11 @@ pub struct Manifest {
     pub cases: BTreeMap<String, String>,
     /// Every shard, sorted by family then case.
     pub shards: Vec<ShardEntry>,
+    /// Per case, the BLAKE3 of its inputs and build options
+    /// ([`super::build_all::input_hash`]) when its outputs were complete; a rebuild removes
+    /// the entry until the new one is recorded.
+    #[serde(default)]
+    pub inputs: BTreeMap<String, String>,
 }
 
 impl Manifest {
@@ -91,6 +96,7 @@ impl Manifest {
                 .collect(),
             cases: BTreeMap::new(),
             shards: Vec::new(),
+            inputs: BTreeMap::new(),
         }
     }
 
@@ -309,6 +315,33 @@ pub fn build_case(case_dir: &Path, dataset: &Path) -> Result<BuildReport> {
     )?;
 
     // The manifest, last: replace this case's entries, keep the others.
+    update_manifest(dataset, &id, rel, &shards)?;
+    times.export_s = t.elapsed().as_secs_f64();
+    Ok(BuildReport {
+        case_id: id,
+        shards,
+        times,
+        qa: tokens.qa,
+    })
+}
+
+/// Name of the lock file that serializes manifest updates (`docs/shards.md` §Concurrency).
+pub const MANIFEST_LOCK: &str = ".manifest.lock";
+
+/// Runs `edit` on `DATASET/manifest.json` (an empty manifest when there is none) and writes
+/// the result atomically, holding an exclusive lock on `DATASET/.manifest.lock` throughout,
+/// so builds in other threads or processes never lose each other's entries. A dataset built
+/// with another token registry is refused.
+pub fn with_manifest_locked(dataset: &Path, edit: impl FnOnce(&mut Manifest)) -> Result<()> {
+    std::fs::create_dir_all(dataset).at(dataset)?;
+    let lock_path = dataset.join(MANIFEST_LOCK);
+    let lock = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&lock_path)
+        .at(&lock_path)?;
+    lock.lock().at(&lock_path)?; // released when `lock` is dropped
     let mut manifest = match Manifest::read(dataset) {
         Ok(m) => m,
         Err(Error::Io { .. }) => Manifest::empty(),
@@ -326,22 +359,29 @@ pub fn build_case(case_dir: &Path, dataset: &Path) -> Result<BuildReport> {
     }
     manifest.schema_versions = fresh.schema_versions;
     manifest.tool_version = fresh.tool_version;
-    manifest.cases.insert(id.clone(), rel);
-    manifest.shards.retain(|s| s.case_id != id);
-    manifest.shards.extend(shards.iter().cloned());
-    manifest
-        .shards
-        .sort_by(|a, b| (&a.family, &a.case_id).cmp(&(&b.family, &b.case_id)));
+    edit(&mut manifest);
     write_atomic(
         &dataset.join("manifest.json"),
         (serde_json::to_string_pretty(&manifest).map_err(|e| Error::Config(e.to_string()))? + "\n")
             .as_bytes(),
-    )?;
-    times.export_s = t.elapsed().as_secs_f64();
-    Ok(BuildReport {
-        case_id: id,
-        shards,
-        times,
-        qa: tokens.qa,
+    )
+}
+
+/// Replaces case `id`'s record path and shards in the manifest, keeping every other case's,
+/// and forgets its input hash (recorded again once the build is known complete).
+fn update_manifest(
+    dataset: &Path,
+    id: &str,
+    record_rel: String,
+    shards: &[ShardEntry],
+) -> Result<()> {
+    with_manifest_locked(dataset, |manifest| {
+        manifest.cases.insert(id.to_string(), record_rel);
+        manifest.inputs.remove(id);
+        manifest.shards.retain(|s| s.case_id != id);
+        manifest.shards.extend(shards.iter().cloned());
+        manifest
+            .shards
+            .sort_by(|a, b| (&a.family, &a.case_id).cmp(&(&b.family, &b.case_id)));
     })
 }

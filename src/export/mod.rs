@@ -3,6 +3,7 @@
 //! serves `arthrocut volume`, the token folder's ROI tensor and the case generator.
 
 pub mod build;
+pub mod build_all;
 pub mod nifti_write;
 pub mod parquet;
 pub mod schema;
