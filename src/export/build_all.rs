@@ -119,6 +119,9 @@ pub fn list_cases(root_or_list: &Path) -> Result<Vec<PathBuf>> {
             base.join(p)
         });
     }
+    if cases.is_empty() {
+        return Err(Error::invalid(root_or_list, "lists no case folder"));
+    }
     Ok(cases)
 }
 
@@ -545,6 +548,13 @@ mod tests {
         );
         let e = list_cases(&dir.path().join("a")).unwrap_err().to_string();
         assert!(e.contains("use `arthrocut build`"), "{e}");
+        std::fs::write(&list, "# nothing yet\n\n").unwrap();
+        let e = list_cases(&list).unwrap_err().to_string();
+        assert!(e.contains("lists no case folder"), "{e}");
+        let e = list_cases(&dir.path().join("not-a-case"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("no subfolder holds a case.toml"), "{e}");
     }
 
     #[test]
