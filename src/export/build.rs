@@ -145,6 +145,11 @@ pub struct Manifest {
     /// Per family and numeric field over every case: count, min, max, mean, std, q01, q99.
     #[serde(default)]
     pub stats: BTreeMap<String, BTreeMap<String, super::stats::FieldStats>>,
+    /// Per case, the BLAKE3 of its inputs and build options
+    /// ([`super::build_all::input_hash`]) when its outputs were complete; a rebuild removes
+    /// the entry until the new one is recorded.
+    #[serde(default)]
+    pub inputs: BTreeMap<String, String>,
 }
 
 impl Manifest {
@@ -166,6 +171,7 @@ impl Manifest {
             split_sizes: BTreeMap::new(),
             files: Vec::new(),
             stats: BTreeMap::new(),
+            inputs: BTreeMap::new(),
         }
     }
 
@@ -345,7 +351,8 @@ impl BuildOptions {
         Ok(self)
     }
 
-    fn settings(&self) -> DatasetSettings {
+    /// The settings every case of a dataset must share.
+    pub fn settings(&self) -> DatasetSettings {
         DatasetSettings {
             samples: self.samples.clone(),
             template_hash: blake3::hash(self.template_text.as_bytes())
@@ -568,20 +575,27 @@ pub fn build_case_with(
     })
 }
 
-/// Replaces the case's entries in `manifest.json` (keeping the other cases'), refreshes the
-/// dataset-wide files (`template.toml`, `dataset_info.json`) and writes the manifest last.
-#[allow(clippy::too_many_arguments)]
-fn update_manifest(
+/// Name of the lock file that serializes manifest updates (`docs/shards.md` §Concurrency).
+pub const MANIFEST_LOCK: &str = ".manifest.lock";
+
+/// Runs `edit` on `DATASET/manifest.json` (an empty manifest when there is none) and writes
+/// the result atomically, holding an exclusive lock on `DATASET/.manifest.lock` throughout,
+/// so builds in other threads or processes never lose each other's entries. A dataset built
+/// with another token registry is refused; an error from `edit` leaves the manifest as it was.
+pub fn with_manifest_locked(
     dataset: &Path,
-    id: &str,
-    record_rel: String,
-    shards: Vec<ShardEntry>,
-    files: Vec<FileEntry>,
-    case_entry: CaseEntry,
-    settings: &DatasetSettings,
-    options: &BuildOptions,
+    edit: impl FnOnce(&mut Manifest) -> Result<()>,
 ) -> Result<()> {
+    std::fs::create_dir_all(dataset).at(dataset)?;
     let manifest_path = dataset.join("manifest.json");
+    let lock_path = dataset.join(MANIFEST_LOCK);
+    let lock = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&lock_path)
+        .at(&lock_path)?;
+    lock.lock().at(&lock_path)?; // released when `lock` is dropped
     let mut manifest = match Manifest::read(dataset) {
         Ok(m) => m,
         Err(Error::Io { .. }) => Manifest::empty(),
@@ -597,68 +611,92 @@ fn update_manifest(
             ),
         ));
     }
-    let others = manifest.cases.keys().any(|c| c != id);
-    if let Some(have) = &manifest.settings
-        && have != settings
-        && others
-    {
-        return Err(Error::invalid(
-            &manifest_path,
-            format!(
-                "the dataset's other cases were built with other settings (sample options, template or split file): {} vs {}; build into a new dataset",
-                serde_json::to_string(have).unwrap_or_default(),
-                serde_json::to_string(settings).unwrap_or_default()
-            ),
-        ));
-    }
-    manifest.settings = Some(settings.clone());
     manifest.schema_versions = fresh.schema_versions;
     manifest.tool_version = fresh.tool_version;
-    manifest.cases.insert(id.to_string(), record_rel);
-    manifest.case_info.insert(id.to_string(), case_entry);
-    super::splits::check_subjects(
-        manifest
-            .case_info
-            .iter()
-            .map(|(c, e)| (c.as_str(), e.split.as_str(), e.subject_hash.as_str())),
-    )
-    .map_err(|m| Error::invalid(&manifest_path, m))?;
-    manifest.split_sizes = BTreeMap::new();
-    for e in manifest.case_info.values() {
-        *manifest.split_sizes.entry(e.split.clone()).or_insert(0) += 1;
-    }
-    manifest.shards.retain(|s| s.case_id != id);
-    manifest.shards.extend(shards);
-    manifest
-        .shards
-        .sort_by(|a, b| (&a.family, &a.case_id).cmp(&(&b.family, &b.case_id)));
-
-    // Dataset-wide files.
-    write_atomic(
-        &dataset.join("template.toml"),
-        options.template_text.as_bytes(),
-    )?;
-    let splits: std::collections::BTreeSet<String> = manifest.split_sizes.keys().cloned().collect();
-    let info = super::trainer::dataset_info(&splits);
-    write_atomic(
-        &dataset.join("dataset_info.json"),
-        (serde_json::to_string_pretty(&info).map_err(|e| Error::Config(e.to_string()))? + "\n")
-            .as_bytes(),
-    )?;
-    manifest
-        .files
-        .retain(|f| f.case_id != id && !f.case_id.is_empty());
-    manifest.files.extend(files);
-    for rel in ["template.toml", "dataset_info.json"] {
-        manifest.files.push(FileEntry::of(dataset, rel, "")?);
-    }
-    manifest.files.sort_by(|a, b| a.path.cmp(&b.path));
-    manifest.stats = dataset_stats(dataset, &manifest)?;
+    edit(&mut manifest)?;
     write_atomic(
         &manifest_path,
         (serde_json::to_string_pretty(&manifest).map_err(|e| Error::Config(e.to_string()))? + "\n")
             .as_bytes(),
     )
+}
+
+/// Replaces case `id`'s entries in the manifest (keeping every other case's), forgets its
+/// input hash (recorded again once the build is known complete), checks that the dataset's
+/// settings and splits agree, and refreshes the dataset-wide files (`template.toml`,
+/// `dataset_info.json`) and statistics — all under the manifest lock.
+#[allow(clippy::too_many_arguments)]
+fn update_manifest(
+    dataset: &Path,
+    id: &str,
+    record_rel: String,
+    shards: Vec<ShardEntry>,
+    files: Vec<FileEntry>,
+    case_entry: CaseEntry,
+    settings: &DatasetSettings,
+    options: &BuildOptions,
+) -> Result<()> {
+    let manifest_path = dataset.join("manifest.json");
+    with_manifest_locked(dataset, |manifest| {
+        let others = manifest.cases.keys().any(|c| c != id);
+        if let Some(have) = &manifest.settings
+            && have != settings
+            && others
+        {
+            return Err(Error::invalid(
+                &manifest_path,
+                format!(
+                    "the dataset's other cases were built with other settings (sample options, template or split file): {} vs {}; build into a new dataset",
+                    serde_json::to_string(have).unwrap_or_default(),
+                    serde_json::to_string(settings).unwrap_or_default()
+                ),
+            ));
+        }
+        manifest.settings = Some(settings.clone());
+        manifest.cases.insert(id.to_string(), record_rel);
+        manifest.inputs.remove(id);
+        manifest.case_info.insert(id.to_string(), case_entry);
+        super::splits::check_subjects(
+            manifest
+                .case_info
+                .iter()
+                .map(|(c, e)| (c.as_str(), e.split.as_str(), e.subject_hash.as_str())),
+        )
+        .map_err(|m| Error::invalid(&manifest_path, m))?;
+        manifest.split_sizes = BTreeMap::new();
+        for e in manifest.case_info.values() {
+            *manifest.split_sizes.entry(e.split.clone()).or_insert(0) += 1;
+        }
+        manifest.shards.retain(|s| s.case_id != id);
+        manifest.shards.extend(shards);
+        manifest
+            .shards
+            .sort_by(|a, b| (&a.family, &a.case_id).cmp(&(&b.family, &b.case_id)));
+
+        // Dataset-wide files.
+        write_atomic(
+            &dataset.join("template.toml"),
+            options.template_text.as_bytes(),
+        )?;
+        let splits: std::collections::BTreeSet<String> =
+            manifest.split_sizes.keys().cloned().collect();
+        let info = super::trainer::dataset_info(&splits);
+        write_atomic(
+            &dataset.join("dataset_info.json"),
+            (serde_json::to_string_pretty(&info).map_err(|e| Error::Config(e.to_string()))? + "\n")
+                .as_bytes(),
+        )?;
+        manifest
+            .files
+            .retain(|f| f.case_id != id && !f.case_id.is_empty());
+        manifest.files.extend(files);
+        for rel in ["template.toml", "dataset_info.json"] {
+            manifest.files.push(FileEntry::of(dataset, rel, "")?);
+        }
+        manifest.files.sort_by(|a, b| a.path.cmp(&b.path));
+        manifest.stats = dataset_stats(dataset, manifest)?;
+        Ok(())
+    })
 }
 
 /// Merges the per-case sketches (`cases/<id>.json` `stats`) of every case in the manifest.
