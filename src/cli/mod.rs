@@ -42,6 +42,10 @@ pub enum Command {
         /// Write the noise-free variant (no tracking, image or depth noise).
         #[arg(long)]
         noise_free: bool,
+        /// Inject a long femur-marker occlusion during the first femoral cut (a bad stretch
+        /// for the QA report and curation; ground_truth/bad_occlusion.json).
+        #[arg(long)]
+        bad_occlusion: bool,
         /// Replace the output folder if it exists.
         #[arg(long)]
         force: bool,
@@ -132,6 +136,19 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Write a self-contained HTML QA report of a dataset (all cases or one): stream
+    /// timeline, clock fits and latency, tracker quality, blade during each CUT, PIT key
+    /// views, token statistics, and the dataset's QA table, splits and exclusions.
+    Report {
+        /// Dataset folder.
+        dataset: PathBuf,
+        /// Only this case.
+        #[arg(long)]
+        case: Option<String>,
+        /// Output HTML file (default DATASET/report.html).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Check a dataset: checksums, shard schemas, file metadata, every action against the
     /// grammar, every PIT image, the manifest. Exit status 1 when anything is wrong.
     Validate {
@@ -201,6 +218,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             seed,
             profile,
             noise_free,
+            bad_occlusion,
             force,
         } => {
             if force && out.exists() {
@@ -211,6 +229,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
                 profile,
                 seed,
                 noise: !noise_free,
+                bad_occlusion,
             };
             let start = Instant::now();
             let report = synth::generate(&out, &opts)?;
@@ -278,6 +297,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Tokenize { case, out } => tokenize(&case, &out),
         Command::Build { case, out, json } => build(&case, &out, json),
         Command::Validate { dataset, json } => validate(&dataset, json),
+        Command::Report { dataset, case, out } => report(&dataset, case.as_deref(), out.as_deref()),
         Command::Schemas { out } => {
             for p in crate::export::schema::write_shard_schemas(&out)? {
                 println!("{}", p.display());
@@ -424,6 +444,22 @@ fn validate(dataset: &std::path::Path, json: bool) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn report(
+    dataset: &std::path::Path,
+    case: Option<&str>,
+    out: Option<&std::path::Path>,
+) -> anyhow::Result<()> {
+    let r = crate::report::write_report(dataset, case, out)?;
+    println!(
+        "report of {} case(s), {} curation flag(s) → {} ({})",
+        r.cases.len(),
+        r.flags,
+        r.path.display(),
+        human_bytes(r.bytes as u64)
+    );
+    Ok(())
+}
+
 fn build(case: &std::path::Path, dataset: &std::path::Path, json: bool) -> anyhow::Result<()> {
     let t = Instant::now();
     let r = crate::export::build::build_case(case, dataset)?;
@@ -451,6 +487,18 @@ fn build(case: &std::path::Path, dataset: &std::path::Path, json: bool) -> anyho
         q.safety_violations,
         q.commands_outside_grid
     );
+    for f in &r.flags {
+        let scope = match f.scope {
+            crate::export::curation::Scope::Case => "whole case".to_string(),
+            crate::export::curation::Scope::Steps { first, last } => {
+                format!("steps {first}–{last}")
+            }
+        };
+        println!(
+            "  QA flag {} ({}): {scope}: {:.3} {} (threshold {} {})",
+            f.rule, f.subject, f.measured, f.unit, f.threshold, f.unit
+        );
+    }
     let s = &r.times;
     println!(
         "  stages: ingest {:.3} s, align {:.3} s, tokenize {:.3} s, export {:.3} s; total {:.3} s",

@@ -113,6 +113,8 @@ pub struct BuildReport {
     pub times: StageTimes,
     /// Token QA counts.
     pub qa: crate::tokenize::run::TokenQa,
+    /// Curation flags (default thresholds), also in the case record.
+    pub flags: Vec<super::curation::Flag>,
 }
 
 fn entry(root: &Path, family: &str, case_id: &str, version: u32, info: ShardInfo) -> ShardEntry {
@@ -228,12 +230,16 @@ pub fn build_case(case_dir: &Path, dataset: &Path) -> Result<BuildReport> {
     if dataset.exists() {
         sweep_temporaries(dataset)?;
     }
+    let prepared = prepare_case(case_dir, &mut times)?;
+    // QA (issue 8): curation flags for the case record, series for the report.
+    let flags = super::curation::evaluate(&prepared, &super::curation::CurationConfig::default());
+    let series = super::series::case_series(&prepared);
     let PreparedCase {
         case,
         aligned,
         tokens,
         ..
-    } = prepare_case(case_dir, &mut times)?;
+    } = prepared;
 
     let t = Instant::now();
     let id = case.manifest.case_id.clone();
@@ -300,11 +306,17 @@ pub fn build_case(case_dir: &Path, dataset: &Path) -> Result<BuildReport> {
             "tibia": tokens.pit.tibia,
             "unknown_landmarks": tokens.pit.unknown_landmarks,
         },
+        "curation": { "flags": flags },
     });
     let rel = format!("cases/{id}.json");
     write_atomic(
         &dataset.join(&rel),
         (serde_json::to_string_pretty(&record).map_err(|e| Error::Config(e.to_string()))? + "\n")
+            .as_bytes(),
+    )?;
+    write_atomic(
+        &dataset.join(format!("cases/{id}.series.json")),
+        (serde_json::to_string(&series).map_err(|e| Error::Config(e.to_string()))? + "\n")
             .as_bytes(),
     )?;
 
@@ -343,5 +355,6 @@ pub fn build_case(case_dir: &Path, dataset: &Path) -> Result<BuildReport> {
         shards,
         times,
         qa: tokens.qa,
+        flags,
     })
 }

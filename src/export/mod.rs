@@ -3,9 +3,11 @@
 //! serves `arthrocut volume`, the token folder's ROI tensor and the case generator.
 
 pub mod build;
+pub mod curation;
 pub mod nifti_write;
 pub mod parquet;
 pub mod schema;
+pub mod series;
 pub mod timeline_shard;
 pub mod token_shards;
 pub mod validate;

@@ -165,6 +165,30 @@ pub struct SynthOptions {
     pub seed: u64,
     /// Add sensor noise (tracking, CT, MR, depth). Off gives the noise-free variant.
     pub noise: bool,
+    /// Inject a deliberately bad stretch: the femur marker occluded for
+    /// [`BAD_OCCLUSION_S`] from 30 % into the first femoral cut (recorded in
+    /// `ground_truth/bad_occlusion.json` and `dropouts.json`), for the QA report and the
+    /// curation rules to find.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub bad_occlusion: bool,
+}
+
+/// Length of the femur-marker occlusion [`SynthOptions::bad_occlusion`] injects, s.
+pub const BAD_OCCLUSION_S: f64 = 1.5;
+
+/// `ground_truth/bad_occlusion.json`: the injected bad stretch.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BadOcclusion {
+    /// The occluded tool (the femur marker).
+    pub dropout: tracking::Dropout,
+    /// Reference time at which the last frame before the occlusion was measured, ns.
+    pub last_seen_ref_ns: i64,
+    /// Reference time at which the first frame after the occlusion was measured, ns.
+    pub seen_again_ref_ns: i64,
+    /// Plane of the cut it falls into.
+    pub plane: String,
+    /// The CUT command's time (reference ns) and the end of the cut (the retract command).
+    pub cut_ref_ns: [i64; 2],
 }
 
 impl SynthOptions {
@@ -174,6 +198,7 @@ impl SynthOptions {
             profile,
             seed,
             noise: true,
+            bad_occlusion: false,
         }
     }
 }
@@ -625,13 +650,45 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
         .filter(|s| s.motion == Motion::Cut)
         .nth(2);
     let forced = third_cut.map(|s| reference_start_ns + (s.t0_ns + s.t1_ns) / 2);
-    let dropouts = tracking::draw_dropouts(
+    let mut dropouts = tracking::draw_dropouts(
         &tools,
         &tracker,
         forced,
         params.occlusions_per_min,
         &mut rng_for(seed, "dropouts"),
     );
+    let bad_occlusion = if opts.bad_occlusion {
+        let cut = scenario
+            .segments
+            .iter()
+            .find(|s| {
+                s.motion == Motion::Cut
+                    && s.plane
+                        .is_some_and(|p| planes[p].bone == crate::ingest::case::Bone::Femur)
+            })
+            .ok_or_else(|| Error::Config("the plan has no femoral cut".into()))?;
+        let start = reference_start_ns + cut.t0_ns + (cut.t1_ns - cut.t0_ns) * 3 / 10;
+        let d = tracking::force_dropout(
+            &tools,
+            &tracker,
+            &mut dropouts,
+            scenario::ToolRole::Femur,
+            start,
+            start + (BAD_OCCLUSION_S * 1e9) as i64,
+        );
+        Some(BadOcclusion {
+            last_seen_ref_ns: tracker.measured_ref_ns(d.first_frame - 1),
+            seen_again_ref_ns: tracker.measured_ref_ns(d.last_frame + 1),
+            dropout: d,
+            plane: planes[cut.plane.unwrap_or(0)].id.clone(),
+            cut_ref_ns: [
+                reference_start_ns + cut.t0_ns,
+                reference_start_ns + cut.t1_ns,
+            ],
+        })
+    } else {
+        None
+    };
     let noise = opts.noise.then_some(TrackingNoise {
         translation_mm: 0.1,
         rotation_deg: 0.03,
@@ -845,6 +902,9 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
     let gt = dir.join("ground_truth");
     write_json(&gt.join("actions.json"), &actions)?;
     write_json(&gt.join("dropouts.json"), &dropouts)?;
+    if let Some(b) = &bad_occlusion {
+        write_json(&gt.join("bad_occlusion.json"), b)?;
+    }
     write_json(
         &gt.join("frame_drops.json"),
         &json!({"dropped_counters": camera.dropped}),

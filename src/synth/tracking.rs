@@ -213,6 +213,41 @@ pub fn draw_dropouts(
     out
 }
 
+/// Replaces `role`'s dropouts that touch the frames measured between reference times
+/// `from_ref_ns` and `to_ref_ns` by one `Missing` dropout over exactly those frames, and
+/// returns it (`dropouts` stays sorted).
+pub fn force_dropout(
+    tools: &[ToolSpec],
+    truth: &TrackerTruth,
+    dropouts: &mut Vec<Dropout>,
+    role: ToolRole,
+    from_ref_ns: i64,
+    to_ref_ns: i64,
+) -> Dropout {
+    let frame_at = |t_ref: i64| {
+        let dev = truth.clock.to_device(t_ref + truth.latency_ns);
+        truth.epoch_frame as f64
+            + (dev - truth.clock.device_epoch_ns) as f64 / truth.frame_period_ns
+    };
+    let first = frame_at(from_ref_ns).ceil() as u64;
+    let last = (frame_at(to_ref_ns).floor() as u64).clamp(first, truth.frames[1] - 1);
+    dropouts.retain(|d| d.role != role || d.last_frame + 2 < first || d.first_frame > last + 2);
+    let d = Dropout {
+        role,
+        tool: tools
+            .iter()
+            .find(|t| t.role == role)
+            .map(|t| t.name.clone())
+            .unwrap_or_default(),
+        first_frame: first,
+        last_frame: last,
+        state: LossState::Missing,
+    };
+    dropouts.push(d.clone());
+    dropouts.sort_by_key(|d| (d.role as u8, d.first_frame));
+    d
+}
+
 fn fmt_time(ns: i64) -> String {
     format!("{}.{:09}", ns.div_euclid(NS_PER_S), ns.rem_euclid(NS_PER_S))
 }
