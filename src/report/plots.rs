@@ -256,11 +256,14 @@ fn lines(
     y_desc: &str,
     series: &[(String, Vec<(f64, f64)>)],
     shade: &[(f64, f64)],
+    x_range: Option<(f64, f64)>,
 ) -> String {
     if series.iter().all(|s| s.1.is_empty()) {
         return empty(id, &format!("{title}: no data"));
     }
-    let (x0, x1) = bounds(series.iter().flat_map(|s| s.1.iter().map(|p| p.0)));
+    let (x0, x1) = x_range
+        .filter(|r| r.1 > r.0)
+        .unwrap_or_else(|| bounds(series.iter().flat_map(|s| s.1.iter().map(|p| p.0))));
     let (y0, y1) = bounds(series.iter().flat_map(|s| s.1.iter().map(|p| p.1)));
     svg(id, 760, 280, |root| {
         let mut ch = ChartBuilder::on(root)
@@ -355,6 +358,7 @@ pub fn clock_residuals(c: &CaseData) -> String {
         "residual (ms)",
         &series,
         &[],
+        None,
     )
 }
 
@@ -431,6 +435,7 @@ pub fn tracker_rms(c: &CaseData) -> String {
         "RMS (mm)",
         &series,
         &[],
+        None,
     )
 }
 
@@ -450,7 +455,7 @@ pub fn blade(c: &CaseData, index: usize, plane: &str, first: usize, last: usize)
             .filter_map(|k| v[k].map(|x| (sec(k), x)))
             .collect()
     };
-    let mut shade: Vec<(f64, f64)> = c
+    let shade: Vec<(f64, f64)> = c
         .flags
         .iter()
         .filter_map(|f| match f.scope {
@@ -461,10 +466,13 @@ pub fn blade(c: &CaseData, index: usize, plane: &str, first: usize, last: usize)
             _ => None,
         })
         .collect();
-    shade.push((sec(first), sec(first))); // the CUT command
     lines(
         &id,
-        &format!("CUT {plane}: blade against the planned plane (orange: flagged)"),
+        &format!(
+            "CUT {plane} (steps {first}–{last}, {:.2}–{:.2} s): blade vs plane (orange: flagged)",
+            sec(first),
+            sec(last)
+        ),
         "time (s)",
         "mm / deg",
         &[
@@ -472,6 +480,7 @@ pub fn blade(c: &CaseData, index: usize, plane: &str, first: usize, last: usize)
             ("angle (deg)".into(), pick(&tl.blade_angle_deg)),
         ],
         &shade,
+        Some((sec(a), sec(b))),
     )
 }
 
@@ -507,6 +516,7 @@ pub fn tokens(c: &CaseData) -> String {
         "tokens",
         &series,
         &[],
+        None,
     )
 }
 
