@@ -44,6 +44,10 @@ pub enum Command {
         /// Write the noise-free variant (no tracking, image or depth noise).
         #[arg(long)]
         noise_free: bool,
+        /// Inject a long femur-marker occlusion during the first femoral cut (a bad stretch
+        /// for the QA report and curation; ground_truth/bad_occlusion.json).
+        #[arg(long)]
+        bad_occlusion: bool,
         /// Replace the output folder if it exists.
         #[arg(long)]
         force: bool,
@@ -167,6 +171,19 @@ pub enum Command {
         #[command(flatten)]
         dataset: DatasetArgs,
     },
+    /// Write a self-contained HTML QA report of a dataset (all cases or one): stream
+    /// timeline, clock fits and latency, tracker quality, blade during each CUT, PIT key
+    /// views, token statistics, and the dataset's QA table, splits and exclusions.
+    Report {
+        /// Dataset folder.
+        dataset: PathBuf,
+        /// Only this case.
+        #[arg(long)]
+        case: Option<String>,
+        /// Output HTML file (default DATASET/report.html).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Check a dataset: checksums, shard schemas, file metadata, every action against the
     /// grammar, every PIT image, the manifest. Exit status 1 when anything is wrong.
     Validate {
@@ -236,6 +253,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             seed,
             profile,
             noise_free,
+            bad_occlusion,
             force,
         } => {
             if force && out.exists() {
@@ -246,6 +264,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
                 profile,
                 seed,
                 noise: !noise_free,
+                bad_occlusion,
             };
             let start = Instant::now();
             let report = synth::generate(&out, &opts)?;
@@ -336,6 +355,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             dataset.options()?,
         ),
         Command::Validate { dataset, json } => validate(&dataset, json),
+        Command::Report { dataset, case, out } => report(&dataset, case.as_deref(), out.as_deref()),
         Command::Schemas { out } => {
             for p in crate::export::schema::write_shard_schemas(&out)? {
                 println!("{}", p.display());
@@ -487,6 +507,22 @@ fn validate(dataset: &std::path::Path, json: bool) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn report(
+    dataset: &std::path::Path,
+    case: Option<&str>,
+    out: Option<&std::path::Path>,
+) -> anyhow::Result<()> {
+    let r = crate::report::write_report(dataset, case, out)?;
+    println!(
+        "report of {} case(s), {} curation flag(s) → {} ({})",
+        r.cases.len(),
+        r.flags,
+        r.path.display(),
+        human_bytes(r.bytes as u64)
+    );
+    Ok(())
+}
+
 /// How samples are cut and assigned: the options every case of a dataset shares.
 #[derive(Debug, Clone, clap::Args)]
 pub struct DatasetArgs {
@@ -514,9 +550,13 @@ pub struct DatasetArgs {
     /// Split file (TOML: key, train/val/test fractions, overrides; default 0.8/0.1/0.1).
     #[arg(long)]
     splits: Option<PathBuf>,
-    /// Drop the samples that curation rules flag (default: keep them, flagged).
+    /// Drop the samples that curation rules flag (default: keep them, flagged); each
+    /// exclusion is written to manifest.json with its rule and measured value.
     #[arg(long)]
     exclude_failing: bool,
+    /// QA thresholds of the curation rules (TOML; docs/report.md §Curation).
+    #[arg(long)]
+    curation: Option<PathBuf>,
     /// Count sample and pack tokens with this Hugging Face tokenizer.json (default: the
     /// documented estimate, docs/tokens.md §Samples).
     #[arg(long)]
@@ -550,6 +590,9 @@ impl DatasetArgs {
             o.splits = crate::export::splits::SplitConfig::read(s)?;
         }
         o.exclude_failing = self.exclude_failing;
+        if let Some(c) = &self.curation {
+            o.curation = crate::export::curation::CurationConfig::read(c)?;
+        }
         if let Some(t) = &self.tokenizer {
             o.tokens = crate::export::samples::TokenCounter::from_file(t)?;
         }
@@ -613,6 +656,18 @@ fn build(
         q.safety_violations,
         q.commands_outside_grid
     );
+    for f in &r.flags {
+        let scope = match f.scope {
+            crate::export::curation::Scope::Case => "whole case".to_string(),
+            crate::export::curation::Scope::Steps { first, last } => {
+                format!("steps {first}–{last}")
+            }
+        };
+        println!(
+            "  QA flag {} ({}): {scope}: {:.3} {} (threshold {} {})",
+            f.rule, f.subject, f.measured, f.unit, f.threshold, f.unit
+        );
+    }
     let s = &r.times;
     println!(
         "  stages: ingest {:.3} s, align {:.3} s, tokenize {:.3} s, export {:.3} s; total {:.3} s",

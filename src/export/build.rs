@@ -100,6 +100,42 @@ pub struct CaseEntry {
     pub qa: serde_json::Value,
 }
 
+/// What curation dropped: one flag of one case with the sample windows it removed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Exclusion {
+    /// Case id.
+    pub case_id: String,
+    /// The rule, its scope, measured value and threshold.
+    #[serde(flatten)]
+    pub flag: super::curation::Flag,
+    /// Window step ranges `[first, last]` of the dropped samples.
+    pub windows: Vec<(usize, usize)>,
+    /// First target action of each dropped sample (`agt.action_index`).
+    pub actions: Vec<usize>,
+}
+
+/// Groups a case's dropped samples by the flag that dropped them.
+fn exclusions_of(case_id: &str, excluded: &[super::samples::SampleExclusion]) -> Vec<Exclusion> {
+    let mut out: Vec<Exclusion> = Vec::new();
+    for e in excluded {
+        for f in &e.flags {
+            match out.iter_mut().find(|x| &x.flag == f) {
+                Some(x) => {
+                    x.windows.push(e.window);
+                    x.actions.push(e.action_index);
+                }
+                None => out.push(Exclusion {
+                    case_id: case_id.into(),
+                    flag: f.clone(),
+                    windows: vec![e.window],
+                    actions: vec![e.action_index],
+                }),
+            }
+        }
+    }
+    out
+}
+
 /// Settings every case of a dataset must share.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DatasetSettings {
@@ -111,6 +147,12 @@ pub struct DatasetSettings {
     pub split_config_hash: String,
     /// How tokens were counted (`estimate` or the tokenizer.json's hash).
     pub token_count: String,
+    /// Hash of the curation thresholds.
+    #[serde(default)]
+    pub curation_hash: String,
+    /// Whether flagged samples were dropped.
+    #[serde(default)]
+    pub exclude_failing: bool,
 }
 
 /// `manifest.json`.
@@ -142,6 +184,10 @@ pub struct Manifest {
     /// Every other file (images, trainer exports, template), sorted by path.
     #[serde(default)]
     pub files: Vec<FileEntry>,
+    /// Samples curation dropped (`--exclude-failing`): per case and rule, the flag (rule,
+    /// scope, measured value, threshold) and the windows and actions it dropped.
+    #[serde(default)]
+    pub exclusions: Vec<Exclusion>,
     /// Per family and numeric field over every case: count, min, max, mean, std, q01, q99.
     #[serde(default)]
     pub stats: BTreeMap<String, BTreeMap<String, super::stats::FieldStats>>,
@@ -170,6 +216,7 @@ impl Manifest {
             case_info: BTreeMap::new(),
             split_sizes: BTreeMap::new(),
             files: Vec::new(),
+            exclusions: Vec::new(),
             stats: BTreeMap::new(),
             inputs: BTreeMap::new(),
         }
@@ -202,6 +249,8 @@ pub struct BuildReport {
     pub packs: usize,
     /// Samples dropped by curation.
     pub samples_excluded: usize,
+    /// Curation flags (default thresholds), also in the case record.
+    pub flags: Vec<super::curation::Flag>,
 }
 
 fn entry(root: &Path, family: &str, case_id: &str, version: u32, info: ShardInfo) -> ShardEntry {
@@ -327,6 +376,8 @@ pub struct BuildOptions {
     pub exclude_failing: bool,
     /// How sample and pack tokens are counted.
     pub tokens: super::samples::TokenCounter,
+    /// QA thresholds of the curation rules.
+    pub curation: super::curation::CurationConfig,
 }
 
 impl Default for BuildOptions {
@@ -338,6 +389,7 @@ impl Default for BuildOptions {
             splits: Default::default(),
             exclude_failing: false,
             tokens: Default::default(),
+            curation: Default::default(),
         }
     }
 }
@@ -360,6 +412,14 @@ impl BuildOptions {
                 .to_string(),
             split_config_hash: self.splits.hash(),
             token_count: self.tokens.label(),
+            curation_hash: blake3::hash(
+                serde_json::to_string(&self.curation)
+                    .unwrap_or_default()
+                    .as_bytes(),
+            )
+            .to_hex()[..16]
+                .to_string(),
+            exclude_failing: self.exclude_failing,
         }
     }
 }
@@ -381,6 +441,9 @@ pub fn build_case_with(
         sweep_temporaries(dataset)?;
     }
     let prepared = prepare_case(case_dir, &mut times)?;
+    // QA (issue 8): curation flags for the case record, series for the report.
+    let flags = super::curation::evaluate(&prepared, &options.curation);
+    let series = super::series::case_series(&prepared);
     let (case, aligned, tokens) = (&prepared.case, &prepared.aligned, &prepared.tokens);
 
     let t = Instant::now();
@@ -445,7 +508,6 @@ pub fn build_case_with(
     let subject = case.manifest.subject.clone().unwrap_or_else(|| id.clone());
     let split = options.splits.assign(&id, &subject);
     let settings = options.settings();
-    let flags: Vec<super::samples::StepFlag> = Vec::new();
     let cs = case_samples(
         &prepared,
         &options.samples,
@@ -531,11 +593,17 @@ pub fn build_case_with(
             "unknown_landmarks": tokens.pit.unknown_landmarks,
         },
         "stats": sketches,
+        "curation": { "flags": flags },
     });
     let rel = format!("cases/{id}.json");
     write_atomic(
         &dataset.join(&rel),
         (serde_json::to_string_pretty(&record).map_err(|e| Error::Config(e.to_string()))? + "\n")
+            .as_bytes(),
+    )?;
+    write_atomic(
+        &dataset.join(format!("cases/{id}.series.json")),
+        (serde_json::to_string(&series).map_err(|e| Error::Config(e.to_string()))? + "\n")
             .as_bytes(),
     )?;
     let case_entry = CaseEntry {
@@ -559,6 +627,7 @@ pub fn build_case_with(
         shards.clone(),
         files,
         case_entry,
+        exclusions_of(&id, &cs.excluded),
         &settings,
         options,
     )?;
@@ -572,6 +641,7 @@ pub fn build_case_with(
         samples: cs.samples.len(),
         packs: packs.len(),
         samples_excluded: cs.excluded.len(),
+        flags,
     })
 }
 
@@ -633,6 +703,7 @@ fn update_manifest(
     shards: Vec<ShardEntry>,
     files: Vec<FileEntry>,
     case_entry: CaseEntry,
+    exclusions: Vec<Exclusion>,
     settings: &DatasetSettings,
     options: &BuildOptions,
 ) -> Result<()> {
@@ -669,6 +740,8 @@ fn update_manifest(
         }
         manifest.shards.retain(|s| s.case_id != id);
         manifest.shards.extend(shards);
+        manifest.exclusions.retain(|x| x.case_id != id);
+        manifest.exclusions.extend(exclusions);
         manifest
             .shards
             .sort_by(|a, b| (&a.family, &a.case_id).cmp(&(&b.family, &b.case_id)));

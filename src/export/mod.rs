@@ -4,11 +4,13 @@
 
 pub mod build;
 pub mod build_all;
+pub mod curation;
 pub mod nifti_write;
 pub mod parquet;
 pub mod sample_shards;
 pub mod samples;
 pub mod schema;
+pub mod series;
 pub mod splits;
 pub mod stats;
 pub mod timeline_shard;

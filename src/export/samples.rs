@@ -10,6 +10,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use super::build::PreparedCase;
+use super::curation::Flag;
 use crate::error::{Error, IoContext, Result};
 use crate::tokenize::agt::Action;
 use crate::tokenize::tast::TastFrames;
@@ -277,17 +278,6 @@ pub enum SampleImage {
     Frame(u32),
 }
 
-/// A range of grid steps a curation rule flags (inclusive).
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct StepFlag {
-    /// Rule name.
-    pub rule: String,
-    /// First flagged step.
-    pub first: usize,
-    /// Last flagged step.
-    pub last: usize,
-}
-
 /// Auxiliary targets beside a sample.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct AuxTargets {
@@ -346,8 +336,8 @@ pub struct SampleExclusion {
     pub action_index: usize,
     /// Window steps (first, last).
     pub window: (usize, usize),
-    /// The rules it failed.
-    pub rules: Vec<String>,
+    /// The rules it failed, with their measured values and thresholds.
+    pub flags: Vec<Flag>,
 }
 
 /// Samples of one case and what was left out.
@@ -361,13 +351,14 @@ pub struct CaseSamples {
     pub excluded: Vec<SampleExclusion>,
 }
 
-/// Cuts the samples of a prepared case. Windows touching a step of `flags` carry the rule
-/// in `qa_flags`, or are dropped (and listed) when `exclude` is set.
+/// Cuts the samples of a prepared case. Windows touching a flag's scope (a step range, or
+/// the whole case) carry the rule in `qa_flags`, or are dropped (and listed with the flags)
+/// when `exclude` is set.
 pub fn case_samples(
     p: &PreparedCase,
     opts: &SampleOptions,
     template: &Template,
-    flags: &[StepFlag],
+    flags: &[Flag],
     exclude: bool,
     counter: &TokenCounter,
 ) -> Result<CaseSamples> {
@@ -408,19 +399,20 @@ pub fn case_samples(
             .filter_map(|j| anchor.checked_sub(j * opts.stride_steps))
             .collect();
         let (w0, w1) = (window_steps[0], anchor);
-        let hits: Vec<String> = flags
+        let hit: Vec<&Flag> = flags
             .iter()
-            .filter(|f| f.first <= w1 && f.last >= w0)
-            .map(|f| f.rule.clone())
+            .filter(|f| f.scope.intersects(w0, w1))
             .collect();
-        if exclude && !hits.is_empty() {
+        if exclude && !hit.is_empty() {
             out.excluded.push(SampleExclusion {
                 action_index: i,
                 window: (w0, w1),
-                rules: hits,
+                flags: hit.into_iter().cloned().collect(),
             });
             continue;
         }
+        let mut hits: Vec<String> = hit.iter().map(|f| f.rule.clone()).collect();
+        hits.dedup();
 
         // The previous action: the last one issued at or before the anchor step's time.
         let anchor_t = tl.grid.t(anchor);
@@ -817,10 +809,16 @@ mod tests {
         let t = Template::default_template();
         let opts = SampleOptions::default();
         let all = case_samples(&p, &opts, &t, &[], false, &TokenCounter::Estimate).unwrap();
-        let flag = StepFlag {
-            rule: "max_tracker_dropout_during_cut".into(),
-            first: 300,
-            last: 340,
+        let flag = Flag {
+            rule: "cut_tracking_gap".into(),
+            scope: super::super::curation::Scope::Steps {
+                first: 300,
+                last: 340,
+            },
+            measured: 850.0,
+            threshold: 200.0,
+            unit: "ms".into(),
+            subject: "femur".into(),
         };
         let hit = |s: &Sample| s.window_steps[0] <= 340 && *s.window_steps.last().unwrap() >= 300;
         let want: Vec<usize> = all
@@ -854,7 +852,7 @@ mod tests {
             dropped
                 .excluded
                 .iter()
-                .all(|e| e.rules == ["max_tracker_dropout_during_cut"])
+                .all(|e| e.flags.len() == 1 && e.flags[0].rule == "cut_tracking_gap")
         );
     }
 
