@@ -431,8 +431,8 @@ fn demo(dir: PathBuf) -> anyhow::Result<()> {
     }
     println!("arthrocut demo: synthesizing the default case (profile small, seed {DEMO_SEED})");
     let start = Instant::now();
-    let report = synth::generate(&case, &SynthOptions::new(Profile::Small, DEMO_SEED))?;
-    print_summary(&report, start.elapsed().as_secs_f64());
+    let synth_report = synth::generate(&case, &SynthOptions::new(Profile::Small, DEMO_SEED))?;
+    print_summary(&synth_report, start.elapsed().as_secs_f64());
     let manifest = CaseManifest::read(&case)?;
     println!(
         "case contract: {} validated (case {}, {:?} knee)",
@@ -464,12 +464,14 @@ fn demo(dir: PathBuf) -> anyhow::Result<()> {
     build(&case, &dataset, false, true, &Default::default())?;
     println!("\nvalidate:");
     validate(&dataset, false)?;
+    println!("\nQA report:");
+    report(&dataset, None, None)?;
     println!(
         "\nthe case is at {}, its dataset at {}:\n  \
          manifest.json (every shard and file with BLAKE3), template.toml, dataset_info.json\n  \
          shards/{{timeline,tast,agt,pit,samples,packs,frames}}/ (Parquet: pyarrow, polars, DuckDB, datasets)\n  \
          exports/qwen_vl, exports/messages (ms-swift, LLaMA-Factory), exports/llamafactory (Parquet)\n  \
-         images/ (the key views and RGB-D frames the samples name)",
+         images/ (the key views and RGB-D frames the samples name), report.html (QA report)",
         case.display(),
         dataset.display()
     );
@@ -918,6 +920,30 @@ fn bench(dir: &std::path::Path, repeat: usize) -> anyhow::Result<()> {
             tk.tast.text.len(),
             tk.depth.len(),
             tk.pit.images.key_views.len()
+        );
+    }
+
+    // End to end: `build` (ingest → align → tokenize → every shard, images, exports and the
+    // manifest) into a fresh temporary dataset per run.
+    let scratch = std::env::temp_dir().join(format!("arthrocut-bench-{}", std::process::id()));
+    let mut best: Option<(f64, crate::export::build::StageTimes)> = None;
+    for _ in 0..repeat.max(1) {
+        if scratch.exists() {
+            std::fs::remove_dir_all(&scratch)
+                .with_context(|| format!("removing {}", scratch.display()))?;
+        }
+        let t = Instant::now();
+        let r = crate::export::build::build_case(dir, &scratch)?;
+        let wall = t.elapsed().as_secs_f64();
+        if best.as_ref().is_none_or(|(b, _)| wall < *b) {
+            best = Some((wall, r.times));
+        }
+    }
+    std::fs::remove_dir_all(&scratch).ok();
+    if let Some((wall, s)) = best {
+        println!(
+            "{:<28} {wall:>8.3} s end to end (ingest {:.3}, align {:.3}, tokenize {:.3}, export {:.3} s)",
+            "build: one case", s.ingest_s, s.align_s, s.tokenize_s, s.export_s
         );
     }
     Ok(())
