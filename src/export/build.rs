@@ -76,12 +76,17 @@ impl FileEntry {
     pub fn of(dataset: &Path, rel: &str, case_id: &str) -> Result<FileEntry> {
         let p = dataset.join(rel);
         let bytes = std::fs::read(&p).at(&p)?;
-        Ok(FileEntry {
+        Ok(FileEntry::from_bytes(rel, case_id, &bytes))
+    }
+
+    /// The entry of `rel` holding `bytes` (what was just written there).
+    pub fn from_bytes(rel: &str, case_id: &str, bytes: &[u8]) -> FileEntry {
+        FileEntry {
             path: rel.into(),
             case_id: case_id.into(),
             bytes: bytes.len() as u64,
-            blake3: blake3::hash(&bytes).to_hex().to_string(),
-        })
+            blake3: blake3::hash(bytes).to_hex().to_string(),
+        }
     }
 }
 
@@ -561,9 +566,7 @@ pub fn build_case_with(
         shards.push(entry(dataset, &spec.family, &id, spec.version, info));
     }
     let mut files = Vec::new();
-    for rel in write_sample_images(dataset, &id, &prepared, &cs.samples)? {
-        files.push(FileEntry::of(dataset, &rel, &id)?);
-    }
+    files.extend(write_sample_images(dataset, &id, &prepared, &cs.samples)?);
     let exports =
         super::trainer::write_trainer_exports(dataset, &prepared, split, &cs, &options.template)?;
     for rel in [&exports.qwen_vl, &exports.messages, &exports.llamafactory] {

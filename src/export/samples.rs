@@ -623,13 +623,14 @@ pub fn image_rel_path(case_id: &str, p: &PreparedCase, im: &SampleImage) -> Stri
 }
 
 /// Writes every image the samples name (atomically; PIT views as encoded, RGB-D colour files
-/// copied byte for byte) and returns the relative paths written, sorted.
+/// copied byte for byte) and returns their manifest entries (hashed from the bytes written),
+/// sorted by path.
 pub fn write_sample_images(
     dataset: &Path,
     case_id: &str,
     p: &PreparedCase,
     samples: &[Sample],
-) -> Result<Vec<String>> {
+) -> Result<Vec<super::build::FileEntry>> {
     let mut wanted: BTreeMap<String, &SampleImage> = BTreeMap::new();
     for s in samples {
         for im in &s.images {
@@ -651,20 +652,20 @@ pub fn write_sample_images(
         .par_iter()
         .map(|(rel, im)| {
             let dst = dataset.join(rel);
-            match im {
-                SampleImage::KeyView(k) => {
-                    crate::fsio::write_atomic(&dst, &p.tokens.pit.images.key_views[*k].png)
-                }
+            let frame_bytes;
+            let bytes: &[u8] = match im {
+                SampleImage::KeyView(k) => &p.tokens.pit.images.key_views[*k].png,
                 SampleImage::Frame(f) => {
                     let (index, _) = p.streams.rgbd.as_ref().expect("frames come from the index");
                     let src = &index.frames[*f as usize].color;
-                    let bytes = std::fs::read(src).at(src)?;
-                    crate::fsio::write_atomic(&dst, &bytes)
+                    frame_bytes = std::fs::read(src).at(src)?;
+                    &frame_bytes
                 }
-            }
+            };
+            crate::fsio::write_atomic(&dst, bytes)?;
+            Ok(super::build::FileEntry::from_bytes(rel, case_id, bytes))
         })
-        .collect::<Result<Vec<()>>>()?;
-    Ok(wanted.into_keys().collect())
+        .collect()
 }
 
 #[cfg(test)]
