@@ -689,22 +689,22 @@ pub fn read_dicom_series(dir: &Path, reader: &DicomSeriesReader) -> Result<Volum
         }
     }
     let plane = geometry.dims[0] * geometry.dims[1];
-    // Decode each file once (a multi-frame file holds several slices), in parallel.
-    let mut by_file: BTreeMap<&Path, Vec<(u32, usize)>> = BTreeMap::new();
-    for (k, s) in slices.iter().enumerate() {
-        by_file
-            .entry(s.path.as_path())
-            .or_default()
-            .push((s.frame, k));
-    }
-    let decoded: Vec<Vec<(usize, Vec<f32>)>> = by_file
-        .into_par_iter()
-        .map(|(path, frames)| decode_frames(path, &frames, plane))
-        .collect::<Result<_>>()?;
+    // Decode each file once (a multi-frame file holds several slices), in parallel, each
+    // frame straight into its slice of the volume.
     let mut voxels = vec![0f32; geometry.len()];
-    for (k, values) in decoded.into_iter().flatten() {
-        voxels[k * plane..(k + 1) * plane].copy_from_slice(&values);
+    let mut slots: Vec<Option<&mut [f32]>> = voxels.chunks_mut(plane).map(Some).collect();
+    let mut by_file: BTreeMap<&Path, Vec<(u32, &mut [f32])>> = BTreeMap::new();
+    for (k, s) in slices.iter().enumerate() {
+        if let Some(slot) = slots.get_mut(k).and_then(Option::take) {
+            by_file
+                .entry(s.path.as_path())
+                .or_default()
+                .push((s.frame, slot));
+        }
     }
+    by_file
+        .into_par_iter()
+        .try_for_each(|(path, frames)| decode_frames(path, frames))?;
     let mut transfer_syntaxes: Vec<&str> =
         slices.iter().map(|s| s.transfer_syntax.as_str()).collect();
     transfer_syntaxes.sort_unstable();
@@ -725,15 +725,17 @@ pub fn read_dicom_series(dir: &Path, reader: &DicomSeriesReader) -> Result<Volum
     })
 }
 
-/// Decodes `frames` of one file into modality values; `(frame, slice index)` pairs.
-fn decode_frames(
-    path: &Path,
-    frames: &[(u32, usize)],
-    plane: usize,
-) -> Result<Vec<(usize, Vec<f32>)>> {
+/// Decodes `frames` of one file into modality values, each into its output slice.
+fn decode_frames(path: &Path, frames: Vec<(u32, &mut [f32])>) -> Result<()> {
     let obj = OpenFileOptions::new()
         .open_file(path)
         .map_err(|e| Error::invalid(path, format!("not a readable DICOM file: {e}")))?;
+    if let Some(native) = NativePixels::of(&obj) {
+        for (f, out) in frames {
+            native.frame(path, f, out)?;
+        }
+        return Ok(());
+    }
     let ts = obj
         .meta()
         .transfer_syntax()
@@ -750,25 +752,157 @@ fn decode_frames(
     };
     let data = obj.decode_pixel_data().map_err(|e| cannot(&e))?;
     let opts = ConvertOptions::new().with_modality_lut(ModalityLutOption::Default);
-    frames
+    for (f, out) in frames {
+        let v: Vec<f32> = data
+            .to_vec_frame_with_options(f, &opts)
+            .map_err(|e| cannot(&e))?;
+        check_frame_len(path, f, v.len(), out.len())?;
+        out.copy_from_slice(&v);
+    }
+    Ok(())
+}
+
+fn check_frame_len(path: &Path, frame: u32, got: usize, plane: usize) -> Result<()> {
+    if got == plane {
+        return Ok(());
+    }
+    Err(Error::AtRecord {
+        path: path.into(),
+        record: format!("frame {}", frame + 1),
+        message: format!("decoded {got} values, expected rows × columns = {plane}"),
+    })
+}
+
+/// Uncompressed little-endian transfer syntaxes (implicit and explicit VR).
+const NATIVE_LITTLE_ENDIAN: [&str; 2] = ["1.2.840.10008.1.2", "1.2.840.10008.1.2.1"];
+
+/// The common CT case read without the general decoder's copies: one uncompressed
+/// little-endian 16-bit grayscale frame with a plain rescale. The values are the
+/// decoder's to the bit (PS3.3 C.7.6.3.1 and C.11.1.1.2, as `dicom-pixeldata` applies them:
+/// the low Bits Stored bits, sign-extended when Pixel Representation is 1, times Rescale
+/// Slope plus Rescale Intercept in `f64`, then rounded to `f32`). Anything else (compressed
+/// syntaxes, 8 or 32 bits, multi-frame functional groups, a Modality LUT Sequence, values the
+/// fast path does not parse) goes to the general decoder.
+struct NativePixels<'a> {
+    /// Stored samples, as `u16` bit patterns.
+    samples: NativeSamples<'a>,
+    bits_stored: u32,
+    signed: bool,
+    slope: f64,
+    intercept: f64,
+}
+
+enum NativeSamples<'a> {
+    LittleEndianBytes(&'a [u8]),
+    Words(&'a [u16]),
+    SignedWords(&'a [i16]),
+}
+
+impl<'a> NativePixels<'a> {
+    fn of(obj: &'a dicom_object::DefaultDicomObject) -> Option<NativePixels<'a>> {
+        use dicom_core::PrimitiveValue as P;
+        let ts = obj.meta().transfer_syntax().trim_end_matches('\0');
+        if !NATIVE_LITTLE_ENDIAN.contains(&ts) {
+            return None;
+        }
+        let o: &InMemDicomObject = obj;
+        let uint = |tag: Tag| elem(o, tag).and_then(|e| e.to_int::<u32>().ok());
+        let one_frame = uint(tags::NUMBER_OF_FRAMES).is_none_or(|n| n <= 1);
+        let plain = [
+            tags::PER_FRAME_FUNCTIONAL_GROUPS_SEQUENCE,
+            tags::SHARED_FUNCTIONAL_GROUPS_SEQUENCE,
+            tags::MODALITY_LUT_SEQUENCE,
+        ]
         .iter()
-        .map(|&(f, k)| {
-            let v: Vec<f32> = data
-                .to_vec_frame_with_options(f, &opts)
-                .map_err(|e| cannot(&e))?;
-            if v.len() != plane {
-                return Err(Error::AtRecord {
-                    path: path.into(),
-                    record: format!("frame {}", f + 1),
-                    message: format!(
-                        "decoded {} values, expected rows × columns = {plane}",
-                        v.len()
-                    ),
-                });
-            }
-            Ok((k, v))
+        .all(|&t| elem(o, t).is_none());
+        let monochrome = text(o, tags::PHOTOMETRIC_INTERPRETATION)
+            .is_some_and(|p| p == "MONOCHROME1" || p == "MONOCHROME2");
+        let bits_stored = uint(tags::BITS_STORED)?;
+        if !(one_frame
+            && plain
+            && monochrome
+            && uint(tags::SAMPLES_PER_PIXEL).is_none_or(|n| n == 1)
+            && uint(tags::BITS_ALLOCATED)? == 16
+            && (1..=16).contains(&bits_stored))
+        {
+            return None;
+        }
+        let signed = match uint(tags::PIXEL_REPRESENTATION)? {
+            0 => false,
+            1 => true,
+            _ => return None,
+        };
+        let float = |tag: Tag, default: f64| match elem(o, tag) {
+            None => Some(default),
+            Some(e) => e.to_float64().ok().filter(|v| v.is_finite()),
+        };
+        let (slope, intercept) = (
+            float(tags::RESCALE_SLOPE, 1.0)?,
+            float(tags::RESCALE_INTERCEPT, 0.0)?,
+        );
+        let samples = match elem(o, tags::PIXEL_DATA)?.value().primitive()? {
+            P::U8(b) => NativeSamples::LittleEndianBytes(b),
+            P::U16(w) => NativeSamples::Words(w),
+            P::I16(w) => NativeSamples::SignedWords(w),
+            _ => return None,
+        };
+        Some(NativePixels {
+            samples,
+            bits_stored,
+            signed,
+            slope,
+            intercept,
         })
-        .collect()
+    }
+
+    /// Writes frame `frame` (0 only) into `out`.
+    fn frame(&self, path: &Path, frame: u32, out: &mut [f32]) -> Result<()> {
+        let n = out.len();
+        let have = match self.samples {
+            NativeSamples::LittleEndianBytes(b) => b.len() / 2,
+            NativeSamples::Words(w) => w.len(),
+            NativeSamples::SignedWords(w) => w.len(),
+        };
+        if frame != 0 || have != n {
+            return Err(Error::AtRecord {
+                path: path.into(),
+                record: format!("frame {}", frame + 1),
+                message: format!(
+                    "the pixel data holds {have} samples, expected rows × columns = {n}"
+                ),
+            });
+        }
+        let mask = ((1u32 << self.bits_stored) - 1) as u16;
+        let sign = 1u32 << (self.bits_stored - 1);
+        let (signed, slope, intercept) = (self.signed, self.slope, self.intercept);
+        let value = move |raw: u16| -> f32 {
+            let v = u32::from(raw & mask);
+            let x = if signed && v >= sign {
+                f64::from(v) - f64::from(sign << 1)
+            } else {
+                f64::from(v)
+            };
+            (slope * x + intercept) as f32
+        };
+        match self.samples {
+            NativeSamples::LittleEndianBytes(b) => {
+                for (o, c) in out.iter_mut().zip(b.chunks_exact(2)) {
+                    *o = value(u16::from_le_bytes([c[0], c[1]]));
+                }
+            }
+            NativeSamples::Words(w) => {
+                for (o, &v) in out.iter_mut().zip(w) {
+                    *o = value(v);
+                }
+            }
+            NativeSamples::SignedWords(w) => {
+                for (o, &v) in out.iter_mut().zip(w) {
+                    *o = value(v as u16);
+                }
+            }
+        }
+        Ok(())
+    }
 }
 
 /// A summary of a candidate stack for `inspect` (no patient data: UID, modality, counts, key).
@@ -1057,6 +1191,74 @@ mod tests {
             e.contains("series 1.2.3 not found") && e.contains("2.25.1234"),
             "{e}"
         );
+    }
+
+    /// The fast path's values and the general decoder's, of one single-frame file.
+    fn both_decoders(path: &Path) -> Option<(Vec<f32>, Vec<f32>)> {
+        let obj = open_file(path).unwrap();
+        let native = NativePixels::of(&obj)?;
+        let slow: Vec<f32> = obj
+            .decode_pixel_data()
+            .unwrap()
+            .to_vec_frame_with_options(
+                0,
+                &ConvertOptions::new().with_modality_lut(ModalityLutOption::Default),
+            )
+            .unwrap();
+        let mut fast = vec![f32::NAN; slow.len()];
+        native.frame(path, 0, &mut fast).unwrap();
+        Some((fast, slow))
+    }
+
+    #[test]
+    fn native_fast_path_equals_the_general_decoder_to_the_bit() {
+        let (_tmp, files) = series_copy();
+        let f = &files[0];
+        let same = |f: &Path| {
+            let (fast, slow) = both_decoders(f).expect("the fast path applies");
+            assert!(
+                fast.iter()
+                    .zip(&slow)
+                    .all(|(a, b)| a.to_bits() == b.to_bits())
+            );
+            fast
+        };
+        let base = same(f);
+        let put = |tag, vr, v: PrimitiveValue| {
+            edit(f, |o| {
+                o.put(DataElement::new(tag, vr, v));
+            })
+        };
+        // 12 bits stored, signed, with a fractional rescale: the high bits are ignored and
+        // bit 11 is the sign, as the standard and the decoder have it.
+        put(tags::BITS_STORED, VR::US, PrimitiveValue::from(12u16));
+        put(tags::HIGH_BIT, VR::US, PrimitiveValue::from(11u16));
+        put(
+            tags::PIXEL_REPRESENTATION,
+            VR::US,
+            PrimitiveValue::from(1u16),
+        );
+        put(tags::RESCALE_SLOPE, VR::DS, PrimitiveValue::from("0.37"));
+        put(
+            tags::RESCALE_INTERCEPT,
+            VR::DS,
+            PrimitiveValue::from("-1000.25"),
+        );
+        let signed = same(f);
+        assert!(signed.iter().zip(&base).any(|(a, b)| a != b));
+        put(
+            tags::PIXEL_REPRESENTATION,
+            VR::US,
+            PrimitiveValue::from(0u16),
+        );
+        same(f);
+        // Not the fast path's: colour, or a modality LUT sequence.
+        put(
+            tags::PHOTOMETRIC_INTERPRETATION,
+            VR::CS,
+            PrimitiveValue::from("RGB"),
+        );
+        assert!(both_decoders(f).is_none());
     }
 
     #[test]

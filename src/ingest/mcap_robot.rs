@@ -205,6 +205,71 @@ fn read_some(file: &mut File, buf: &mut [u8]) -> std::io::Result<usize> {
     }
 }
 
+/// Decompresses chunks into one buffer reused from chunk to chunk.
+#[derive(Default)]
+struct ChunkBuffer {
+    zstd: Option<zstd::bulk::Decompressor<'static>>,
+    out: Vec<u8>,
+}
+
+impl ChunkBuffer {
+    /// The chunk's records, decompressed and checked against its size and CRC.
+    fn decompress<'a>(
+        &'a mut self,
+        header: &mcap::records::ChunkHeader,
+        data: &'a [u8],
+    ) -> std::result::Result<&'a [u8], String> {
+        let size = usize::try_from(header.uncompressed_size)
+            .ok()
+            .filter(|&n| n <= MCAP_RECORD_LIMIT_BYTES)
+            .ok_or_else(|| {
+                format!(
+                    "chunk of {} bytes uncompressed is larger than the {MCAP_RECORD_LIMIT_BYTES}-byte limit",
+                    header.uncompressed_size
+                )
+            })?;
+        let records: &[u8] = match header.compression.as_str() {
+            "" => data,
+            "zstd" => {
+                let dec = match &mut self.zstd {
+                    Some(d) => d,
+                    None => self.zstd.insert(
+                        zstd::bulk::Decompressor::new()
+                            .map_err(|e| format!("cannot start zstd: {e}"))?,
+                    ),
+                };
+                self.out.clear();
+                self.out.reserve(size);
+                dec.decompress_to_buffer(data, &mut self.out)
+                    .map_err(|e| format!("corrupt MCAP: zstd chunk does not decompress: {e}"))?;
+                &self.out
+            }
+            c => {
+                return Err(format!(
+                    "chunk compression `{c}` is not supported (this build reads zstd and \
+                     uncompressed chunks)"
+                ));
+            }
+        };
+        if records.len() != size {
+            return Err(format!(
+                "corrupt MCAP: chunk holds {} bytes, its header says {size}",
+                records.len()
+            ));
+        }
+        if header.uncompressed_crc != 0 {
+            let crc = crc32fast::hash(records);
+            if crc != header.uncompressed_crc {
+                return Err(format!(
+                    "corrupt MCAP: chunk CRC {crc:08x}, its header says {:08x}",
+                    header.uncompressed_crc
+                ));
+            }
+        }
+        Ok(records)
+    }
+}
+
 impl<'r> State<'r> {
     fn new(reader: &'r McapRobotReader, path: &'r Path) -> Self {
         State {
@@ -237,16 +302,19 @@ impl<'r> State<'r> {
         Error::at_record(self.path, record, message)
     }
 
-    /// Reads every record of the file in order.
+    /// Reads every record of the file in order. The linear reader yields chunks whole;
+    /// each is decompressed in one call into a buffer reused across chunks (streaming
+    /// decompression record by record costs a third more) and its records are walked in place.
     fn stream(&mut self) -> Result<()> {
         let path = self.path;
         let mut file = File::open(path).at(path)?;
         let mut lr = LinearReader::new_with_options(
             LinearReaderOptions::default()
-                .with_validate_chunk_crcs(true)
+                .with_emit_chunks(true)
                 .with_validate_data_section_crc(true)
                 .with_record_length_limit(MCAP_RECORD_LIMIT_BYTES),
         );
+        let mut chunk = ChunkBuffer::default();
         let mut summary = false;
         while let Some(event) = lr.next_event() {
             let event = match event {
@@ -266,6 +334,17 @@ impl<'r> State<'r> {
                     }
                     match opcode {
                         op::DATA_END => summary = true,
+                        op::CHUNK => {
+                            let Record::Chunk { header, data } =
+                                mcap::parse_record(opcode, data).map_err(|e| self.mcap_error(e))?
+                            else {
+                                continue;
+                            };
+                            let records = chunk
+                                .decompress(&header, &data)
+                                .map_err(|why| self.chunk_error(&header, why))?;
+                            self.chunk_records(&header, records)?;
+                        }
                         op::SCHEMA | op::CHANNEL | op::MESSAGE => {
                             let rec =
                                 mcap::parse_record(opcode, data).map_err(|e| self.mcap_error(e))?;
@@ -274,6 +353,46 @@ impl<'r> State<'r> {
                         _ => {}
                     }
                 }
+            }
+        }
+        Ok(())
+    }
+
+    fn chunk_error(&self, header: &mcap::records::ChunkHeader, why: String) -> Error {
+        Error::at_record(
+            self.path,
+            format!(
+                "chunk of log_time {}..{} after {} messages",
+                header.message_start_time, header.message_end_time, self.messages
+            ),
+            why,
+        )
+    }
+
+    /// The records of a decompressed chunk: opcode, `u64` length, body, back to back.
+    fn chunk_records(&mut self, header: &mcap::records::ChunkHeader, mut b: &[u8]) -> Result<()> {
+        while !b.is_empty() {
+            let Some((&opcode, rest)) = b.split_first() else {
+                break;
+            };
+            let len = rest
+                .get(..8)
+                .map(|l| u64::from_le_bytes(l.try_into().unwrap_or_default()))
+                .and_then(|l| usize::try_from(l).ok())
+                .filter(|&l| l <= rest.len() - 8);
+            let Some(len) = len else {
+                return Err(self.chunk_error(
+                    header,
+                    format!(
+                        "corrupt MCAP: a record (opcode 0x{opcode:02x}) runs past the end of its chunk"
+                    ),
+                ));
+            };
+            let body = &rest[8..8 + len];
+            b = &rest[8 + len..];
+            if matches!(opcode, op::SCHEMA | op::CHANNEL | op::MESSAGE) {
+                let rec = mcap::parse_record(opcode, body).map_err(|e| self.mcap_error(e))?;
+                self.record(rec)?;
             }
         }
         Ok(())
@@ -455,11 +574,14 @@ impl<'r> State<'r> {
                 ));
             }
             for k in 0..n_names {
-                let name = c.string()?;
-                // Fast path: same order as the first message.
-                let at = if stored[k] == name {
+                // Fast path: the same bytes as the first message's (valid UTF-8) name.
+                let raw = c.string_bytes()?;
+                let at = if stored[k].as_bytes() == raw {
                     k
                 } else {
+                    let at = c.pos - raw.len() - 1;
+                    let name = std::str::from_utf8(raw)
+                        .map_err(|_| format!("corrupt CDR: string at offset {at} is not UTF-8"))?;
                     stored.iter().position(|s| s == name).ok_or_else(|| {
                         format!("joint {name:?} is not among the first message's joints {stored:?}")
                     })?
@@ -481,10 +603,8 @@ impl<'r> State<'r> {
         }
         let base = j.q.len();
         j.q.resize(base + n, f64::NAN);
-        for k in 0..n {
-            let v = c.f64()?;
-            j.q[base + j.perm[k]] = v;
-        }
+        let (q, perm) = (&mut j.q[base..], &j.perm);
+        c.f64s(n, |k, v| q[perm[k]] = v)?;
         for (what, has, out) in [
             ("velocity", &mut j.has_vel, &mut j.qd),
             ("effort", &mut j.has_eff, &mut j.tau),
@@ -502,9 +622,8 @@ impl<'r> State<'r> {
             if m > 0 {
                 let base = out.len();
                 out.resize(base + n, f64::NAN);
-                for k in 0..n {
-                    out[base + j.perm[k]] = c.f64()?;
-                }
+                let (o, perm) = (&mut out[base..], &j.perm);
+                c.f64s(n, |k, v| o[perm[k]] = v)?;
             }
         }
         j.stamp.push(stamp);
@@ -845,11 +964,12 @@ impl<'a> Cdr<'a> {
         Ok(Cdr { b, pos: 4, be })
     }
 
-    fn take(&mut self, n: usize) -> std::result::Result<&'a [u8], String> {
-        let pad = (n - (self.pos - 4) % n) % n;
-        let start = self.pos + pad;
-        let end = start.checked_add(n).filter(|&e| e <= self.b.len());
-        match end {
+    /// The next `n` bytes after padding to `align` (a power of two) from the header's end.
+    #[inline]
+    fn take_aligned(&mut self, n: usize, align: usize) -> std::result::Result<&'a [u8], String> {
+        debug_assert!(align.is_power_of_two());
+        let start = ((self.pos - 4 + align - 1) & !(align - 1)) + 4;
+        match start.checked_add(n).filter(|&e| e <= self.b.len()) {
             Some(end) => {
                 self.pos = end;
                 Ok(&self.b[start..end])
@@ -859,6 +979,34 @@ impl<'a> Cdr<'a> {
                 self.b.len()
             )),
         }
+    }
+
+    /// One primitive of `n` bytes (aligned to its size).
+    #[inline]
+    fn take(&mut self, n: usize) -> std::result::Result<&'a [u8], String> {
+        self.take_aligned(n, n)
+    }
+
+    /// `count` consecutive `f64`s (one alignment, one bounds check), converted into `put`.
+    #[inline]
+    fn f64s(
+        &mut self,
+        count: usize,
+        mut put: impl FnMut(usize, f64),
+    ) -> std::result::Result<(), String> {
+        let bytes = self.take_aligned(count * 8, 8)?;
+        for (k, c) in bytes.chunks_exact(8).enumerate() {
+            let a: [u8; 8] = c.try_into().unwrap_or_default();
+            put(
+                k,
+                if self.be {
+                    f64::from_be_bytes(a)
+                } else {
+                    f64::from_le_bytes(a)
+                },
+            );
+        }
+        Ok(())
     }
 
     fn u32(&mut self) -> std::result::Result<u32, String> {
@@ -875,21 +1023,9 @@ impl<'a> Cdr<'a> {
         self.u32().map(|v| v as i32)
     }
 
-    fn f64(&mut self) -> std::result::Result<f64, String> {
-        let s = self.take(8)?;
-        let a = [s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7]];
-        Ok(if self.be {
-            f64::from_be_bytes(a)
-        } else {
-            f64::from_le_bytes(a)
-        })
-    }
-
     fn f64x7(&mut self) -> std::result::Result<[f64; 7], String> {
         let mut v = [0.0; 7];
-        for x in &mut v {
-            *x = self.f64()?;
-        }
+        self.f64s(7, |k, x| v[k] = x)?;
         Ok(v)
     }
 
@@ -901,9 +1037,19 @@ impl<'a> Cdr<'a> {
     }
 
     fn string(&mut self) -> std::result::Result<&'a str, String> {
+        let start = self.pos;
+        let bytes = self.string_bytes()?;
+        std::str::from_utf8(bytes)
+            .map_err(|_| format!("corrupt CDR: string at offset {start} is not UTF-8"))
+    }
+
+    /// A string's bytes without its NUL, not yet checked to be UTF-8 (for comparing against
+    /// names already validated).
+    #[inline]
+    fn string_bytes(&mut self) -> std::result::Result<&'a [u8], String> {
         let n = self.u32()? as usize;
         if n == 0 {
-            return Ok("");
+            return Ok(b"");
         }
         let start = self.pos;
         let end = start
@@ -917,13 +1063,12 @@ impl<'a> Cdr<'a> {
             })?;
         let bytes = &self.b[start..end];
         self.pos = end;
-        let Some((&0, text)) = bytes.split_last() else {
-            return Err(format!(
+        match bytes.split_last() {
+            Some((&0, text)) => Ok(text),
+            _ => Err(format!(
                 "corrupt CDR: string at offset {start} lacks its NUL"
-            ));
-        };
-        std::str::from_utf8(text)
-            .map_err(|_| format!("corrupt CDR: string at offset {start} is not UTF-8"))
+            )),
+        }
     }
 
     /// A sequence length, checked against the bytes left (`min_elem` bytes per element).
@@ -1290,7 +1435,9 @@ mod tests {
         assert_eq!(c.string().unwrap(), "base");
         assert_eq!(c.seq_len(4).unwrap(), 0);
         assert_eq!(c.seq_len(8).unwrap(), 1);
-        assert_eq!(c.f64().unwrap(), 0.25);
+        let mut v = 0.0;
+        c.f64s(1, |_, x| v = x).unwrap();
+        assert_eq!(v, 0.25);
         assert!(Cdr::new(&[0, 7, 0, 0]).is_err());
         assert!(Cdr::new(&[0, 1]).is_err());
         // Arbitrary bytes never panic.
@@ -1355,6 +1502,25 @@ mod tests {
             .read(&tmp(&dir, "missing.mcap"))
             .unwrap_err();
         assert!(matches!(e, Error::Io { .. }));
+        // The first chunk's CRC and its uncompressed size, each wrong: named errors.
+        let mut at = 8;
+        while bytes[at] != op::CHUNK {
+            at += 9 + u64::from_le_bytes(bytes[at + 1..at + 9].try_into().unwrap()) as usize;
+        }
+        let body = at + 9;
+        for (offset, why) in [(24, "CRC"), (16, "header says")] {
+            let mut b = bytes.clone();
+            b[body + offset] ^= 0x40;
+            std::fs::write(&p, &b).unwrap();
+            let e = McapRobotReader::new(topics())
+                .read(&p)
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains("cut.mcap") && e.contains("chunk") && e.contains(why),
+                "{e}"
+            );
+        }
         let same = McapRobotReader::new(McapTopics {
             joint_states: "/x".into(),
             tcp_pose: "/x".into(),

@@ -31,7 +31,7 @@ use crate::align::timeline::Timeline;
 use crate::error::{Error, Result};
 use crate::geom::Pose;
 use crate::ingest::case::{Bone, Plan, PlannedPlane, Registration};
-use crate::ingest::rgbd::decode_depth_raw;
+use crate::ingest::rgbd::DepthBuffers;
 use crate::ingest::stream::RgbdIndex;
 
 use super::agt::Action;
@@ -64,43 +64,55 @@ pub fn depth_summaries(index: &RgbdIndex, depth_scale_m: f64) -> Result<Vec<Dept
         .frames
         .par_iter()
         .map_init(
-            || vec![0u32; 1 << 16],
-            |hist, f| {
-                let raw = decode_depth_raw(f)?;
-                hist.iter_mut().for_each(|c| *c = 0);
-                for &v in &raw {
+            || (DepthBuffers::default(), vec![0u32; 1 << 16]),
+            |(buffers, hist), f| {
+                let be = buffers.decode_be(f)?;
+                let pixels = be.len() / 2;
+                // Counts straight from the big-endian pairs; only bins up to the largest
+                // value are scanned and cleared afterwards (the histogram stays zeroed).
+                let mut max = 0u16;
+                for c in be.chunks_exact(2) {
+                    let v = u16::from_be_bytes([c[0], c[1]]);
                     hist[usize::from(v)] += 1;
+                    max = max.max(v);
                 }
-                let valid = raw.len() - hist[0] as usize;
-                let valid_fraction = if raw.is_empty() {
+                let used = &mut hist[..=usize::from(max)];
+                let valid = pixels - used[0] as usize;
+                let valid_fraction = if pixels == 0 {
                     0.0
                 } else {
-                    valid as f64 / raw.len() as f64
+                    valid as f64 / pixels as f64
                 };
-                // The value of rank `r` (0-based) among the valid pixels.
-                let rank = |r: usize| -> f64 {
-                    let mut seen = 0usize;
-                    for (v, &c) in hist.iter().enumerate().skip(1) {
+                // The values of ranks `lo` ≤ `hi` (0-based) among the valid pixels, in one scan.
+                let ranks = |lo: usize, hi: usize| -> (f64, f64) {
+                    let (mut seen, mut at_lo) = (0usize, f64::NAN);
+                    for (v, &c) in used.iter().enumerate().skip(1) {
                         seen += c as usize;
-                        if seen > r {
-                            return v as f64 * mm_per_unit;
+                        if at_lo.is_nan() && seen > lo {
+                            at_lo = v as f64 * mm_per_unit;
+                        }
+                        if seen > hi {
+                            return (at_lo, v as f64 * mm_per_unit);
                         }
                     }
-                    f64::NAN
+                    (at_lo, f64::NAN)
                 };
-                Ok(if valid == 0 {
+                let summary = if valid == 0 {
                     DepthSummary {
                         median_mm: f64::NAN,
                         p10_mm: f64::NAN,
                         valid_fraction,
                     }
                 } else {
+                    let (p10_mm, median_mm) = ranks(valid / 10, valid / 2);
                     DepthSummary {
-                        median_mm: rank(valid / 2),
-                        p10_mm: rank(valid / 10),
+                        median_mm,
+                        p10_mm,
                         valid_fraction,
                     }
-                })
+                };
+                used.fill(0);
+                Ok(summary)
             },
         )
         .collect()
