@@ -327,35 +327,66 @@ pub struct PreparedCase {
 
 /// Runs ingest → align → tokenize on `case_dir` with default options, timing each stage
 /// into `times`.
+///
+/// Independent work overlaps: the imaging (volumes, then the PIT block) is read and
+/// tokenized beside the streams, and the depth frames are decoded while the streams are
+/// aligned. Stage times are wall-clock intervals that sum to the elapsed time: a stage runs
+/// from the end of the one before to the end of its last task.
 pub fn prepare_case(case_dir: &Path, times: &mut StageTimes) -> Result<PreparedCase> {
-    let t = Instant::now();
+    use crate::tokenize::run::{case_depth, case_pit, tokenize_case_with};
+    let t0 = Instant::now();
     let case = Case::open(case_dir)?;
-    let (preop, streams) = rayon::join(
-        || crate::ingest::preop::read_preop(&case, &Default::default()),
-        || read_streams(&case),
+    let preop_options = crate::ingest::preop::PreopOptions::default();
+    let token_options = crate::tokenize::run::TokenizeOptions::default();
+    let (plan, registration) =
+        crate::ingest::preop::read_plan_and_registration(&case, &preop_options)?;
+    let (imaging, intraop) = rayon::join(
+        || -> Result<_> {
+            let preop = crate::ingest::preop::read_preop_with(
+                &case,
+                &preop_options,
+                plan.clone(),
+                registration.clone(),
+            )?;
+            let read = Instant::now();
+            let pit = case_pit(&case, &preop, &token_options.pit)?;
+            Ok((preop, pit, read))
+        },
+        || -> Result<_> {
+            let streams = read_streams(&case)?;
+            let read = Instant::now();
+            let (aligned, depth) = rayon::join(
+                || -> Result<_> {
+                    let a = crate::align::run::align_case(
+                        &case,
+                        &streams,
+                        &plan,
+                        &registration,
+                        &Default::default(),
+                    )?;
+                    Ok((a, Instant::now()))
+                },
+                || case_depth(&streams),
+            );
+            Ok((streams, aligned?, depth?, read))
+        },
     );
-    let (preop, streams) = (preop?, streams?);
-    times.ingest_s = t.elapsed().as_secs_f64();
-
-    let t = Instant::now();
-    let aligned = crate::align::run::align_case(
-        &case,
-        &streams,
-        &preop.plan,
-        &preop.registration,
-        &Default::default(),
-    )?;
-    times.align_s = t.elapsed().as_secs_f64();
-
-    let t = Instant::now();
-    let tokens = crate::tokenize::run::tokenize_case(
+    let (preop, pit, imaging_read) = imaging?;
+    let (streams, (aligned, aligned_done), depth, streams_read) = intraop?;
+    let ingested = imaging_read.max(streams_read);
+    let aligned_done = aligned_done.max(ingested);
+    let tokens = tokenize_case_with(
         &case,
         &streams,
         &preop,
         &aligned,
-        &Default::default(),
+        &token_options,
+        pit,
+        depth,
     )?;
-    times.tokenize_s = t.elapsed().as_secs_f64();
+    times.ingest_s = (ingested - t0).as_secs_f64();
+    times.align_s = (aligned_done - ingested).as_secs_f64();
+    times.tokenize_s = aligned_done.elapsed().as_secs_f64();
     Ok(PreparedCase {
         case,
         preop,

@@ -203,6 +203,30 @@ pub fn read_volume(src: &Path, dicom: &DicomSeriesReader) -> Result<Volume> {
 /// the case has one (else its NIfTI), the MR, plan and registration; every landmark must lie
 /// inside the CT.
 pub fn read_preop(case: &Case, options: &PreopOptions) -> Result<Preop> {
+    let (plan, registration) = read_plan_and_registration(case, options)?;
+    read_preop_with(case, options, plan, registration)
+}
+
+/// The plan and the registration of `case`, each validated on its own (the small inputs the
+/// aligner needs, read before the volumes so alignment need not wait for them).
+pub fn read_plan_and_registration(
+    case: &Case,
+    options: &PreopOptions,
+) -> Result<(Plan, Registration)> {
+    let m = &case.manifest;
+    let plan = read_plan(&case.path(&m.files.plan), &options.tolerances)?;
+    let registration = read_registration(&case.path(&m.files.registration), &options.tolerances)?;
+    Ok((plan, registration))
+}
+
+/// [`read_preop`] with the plan and registration already read: the volumes, then the plan's
+/// landmarks and entry points checked against the CT.
+pub fn read_preop_with(
+    case: &Case,
+    options: &PreopOptions,
+    plan: Plan,
+    registration: Registration,
+) -> Result<Preop> {
     let m = &case.manifest;
     let toml = case.path("case.toml");
     let mut dicom = options.dicom.clone();
@@ -242,7 +266,6 @@ pub fn read_preop(case: &Case, options: &PreopOptions) -> Result<Preop> {
     );
     let (ct, mr) = (ct?, mr?);
     let plan_path = case.path(&m.files.plan);
-    let plan = read_plan(&plan_path, &options.tolerances)?;
     for (name, l) in &plan.landmarks {
         if !contains(&ct.geometry, l.position_mm) {
             return Err(Error::invalid(
@@ -265,7 +288,6 @@ pub fn read_preop(case: &Case, options: &PreopOptions) -> Result<Preop> {
             ));
         }
     }
-    let registration = read_registration(&case.path(&m.files.registration), &options.tolerances)?;
     let mr_status = match (&mr, &registration.ct_from_mr) {
         (None, _) => MrStatus::Absent,
         (Some(_), Some(_)) => MrStatus::Registered,

@@ -138,6 +138,40 @@ pub fn tokenize_case(
     aligned: &Aligned,
     options: &TokenizeOptions,
 ) -> Result<CaseTokens> {
+    let (pit, depth) = rayon::join(
+        || case_pit(case, preop, &options.pit),
+        || case_depth(streams),
+    );
+    tokenize_case_with(case, streams, preop, aligned, options, pit?, depth?)
+}
+
+/// The PIT block of a case: needs only the preoperative inputs, so a build computes it
+/// while the intraoperative streams are still being read and aligned.
+pub fn case_pit(case: &Case, preop: &Preop, options: &PitOptions) -> Result<PitBlock> {
+    let anchor = KneeAnchor::from_plan(&preop.plan, &case.path(&case.manifest.files.plan))?;
+    pit_block(preop, &anchor, options)
+}
+
+/// Depth summaries of every RGB-D frame (empty without RGB-D): needs only the frame index,
+/// so a build decodes the frames while the streams are aligned.
+pub fn case_depth(streams: &Streams) -> Result<Vec<DepthSummary>> {
+    match &streams.rgbd {
+        Some((index, report)) => depth_summaries(index, report.calibration.depth_scale),
+        None => Ok(Vec::new()),
+    }
+}
+
+/// [`tokenize_case`] with the PIT block ([`case_pit`]) and depth summaries ([`case_depth`])
+/// already computed.
+pub fn tokenize_case_with(
+    case: &Case,
+    streams: &Streams,
+    preop: &Preop,
+    aligned: &Aligned,
+    options: &TokenizeOptions,
+    pit: PitBlock,
+    depth: Vec<DepthSummary>,
+) -> Result<CaseTokens> {
     let timeline = &aligned.timeline;
     let plan = &preop.plan;
     let anchor = KneeAnchor::from_plan(plan, &case.path(&case.manifest.files.plan))?;
@@ -146,16 +180,6 @@ pub fn tokenize_case(
         &case.path(&case.manifest.files.registration),
         anchor,
     )?;
-    let (pit, depth) = rayon::join(
-        || pit_block(preop, &anchor, &options.pit),
-        || -> Result<Vec<DepthSummary>> {
-            match &streams.rgbd {
-                Some((index, report)) => depth_summaries(index, report.calibration.depth_scale),
-                None => Ok(Vec::new()),
-            }
-        },
-    );
-    let (pit, depth) = (pit?, depth?);
 
     let mut qa = TokenQa::default();
     let events = &streams.console.events;

@@ -163,44 +163,102 @@ fn components(mask: &[bool], dims: [usize; 3]) -> Components {
 }
 
 /// Sets background pixels of each `k` slice that are not 4-connected to its border.
+///
+/// Works on runs of background along rows rather than pixels: runs of neighbouring rows
+/// that overlap are joined (union-find), a run on the border marks its set as outside, and
+/// the runs of the remaining sets are filled. A CT slice is mostly background, so this is
+/// about ten times faster than a pixel flood fill.
 fn fill_slice_holes(mask: &mut [bool], dims: [usize; 3]) {
     let [nx, ny, _] = dims;
-    mask.par_chunks_mut(nx * ny).for_each(|slice| {
-        let mut outside = vec![false; nx * ny];
-        let mut stack = Vec::new();
-        for j in 0..ny {
-            for i in 0..nx {
-                if (i == 0 || j == 0 || i + 1 == nx || j + 1 == ny) && !slice[i + nx * j] {
-                    outside[i + nx * j] = true;
-                    stack.push(i + nx * j);
+    if nx == 0 || ny == 0 {
+        return;
+    }
+    mask.par_chunks_mut(nx * ny)
+        .for_each_init(SliceRuns::default, |runs, slice| {
+            runs.fill_holes(slice, nx, ny)
+        });
+}
+
+/// Background runs of one slice and their union-find forest (buffers reused per slice).
+#[derive(Default)]
+struct SliceRuns {
+    /// `(row, first column, one past the last column)`.
+    runs: Vec<(usize, usize, usize)>,
+    /// First run of each row, and one past the last row's runs at the end.
+    row_start: Vec<usize>,
+    parent: Vec<usize>,
+    outside: Vec<bool>,
+}
+
+impl SliceRuns {
+    fn root(&mut self, mut r: usize) -> usize {
+        while self.parent[r] != r {
+            self.parent[r] = self.parent[self.parent[r]];
+            r = self.parent[r];
+        }
+        r
+    }
+
+    fn join(&mut self, a: usize, b: usize) {
+        let (ra, rb) = (self.root(a), self.root(b));
+        if ra != rb {
+            let (lo, hi) = (ra.min(rb), ra.max(rb));
+            self.parent[hi] = lo;
+            self.outside[lo] |= self.outside[hi];
+        }
+    }
+
+    fn fill_holes(&mut self, slice: &mut [bool], nx: usize, ny: usize) {
+        self.runs.clear();
+        self.row_start.clear();
+        for (j, row) in slice.chunks_exact(nx).enumerate() {
+            self.row_start.push(self.runs.len());
+            let mut i = 0;
+            while i < nx {
+                match row[i..].iter().position(|&m| !m) {
+                    None => break,
+                    Some(d) => i += d,
+                }
+                let len = row[i..].iter().position(|&m| m).unwrap_or(nx - i);
+                self.runs.push((j, i, i + len));
+                i += len;
+            }
+        }
+        self.row_start.push(self.runs.len());
+        let n = self.runs.len();
+        self.parent.clear();
+        self.parent.extend(0..n);
+        self.outside.clear();
+        self.outside.extend(
+            self.runs
+                .iter()
+                .map(|&(j, a, b)| j == 0 || j + 1 == ny || a == 0 || b == nx),
+        );
+        // Join each run with the runs of the row above that share a column.
+        for j in 1..ny {
+            let (mut p, p_end) = (self.row_start[j - 1], self.row_start[j]);
+            let (mut q, q_end) = (self.row_start[j], self.row_start[j + 1]);
+            while p < p_end && q < q_end {
+                let (_, pa, pb) = self.runs[p];
+                let (_, qa, qb) = self.runs[q];
+                if pa < qb && qa < pb {
+                    self.join(p, q);
+                }
+                if pb <= qb {
+                    p += 1;
+                } else {
+                    q += 1;
                 }
             }
         }
-        while let Some(l) = stack.pop() {
-            let (i, j) = (l % nx, l / nx);
-            let mut visit = |n: usize| {
-                if !slice[n] && !outside[n] {
-                    outside[n] = true;
-                    stack.push(n);
-                }
-            };
-            if i > 0 {
-                visit(l - 1);
-            }
-            if i + 1 < nx {
-                visit(l + 1);
-            }
-            if j > 0 {
-                visit(l - nx);
-            }
-            if j + 1 < ny {
-                visit(l + nx);
+        for r in 0..n {
+            let root = self.root(r);
+            if !self.outside[root] {
+                let (j, a, b) = self.runs[r];
+                slice[j * nx + a..j * nx + b].fill(true);
             }
         }
-        for (m, o) in slice.iter_mut().zip(&outside) {
-            *m = *m || !*o;
-        }
-    });
+    }
 }
 
 /// The reference point `knee_centre` of the plan, CT LPS mm.
@@ -747,6 +805,69 @@ mod tests {
         let mut short = ct.clone();
         short.voxels.pop();
         assert!(segment_bones(&short, &plan, &SegmentOptions::default()).is_err());
+    }
+
+    /// The pixel flood fill the run-based hole filling replaced, as the reference.
+    fn fill_holes_by_flood(mask: &mut [bool], nx: usize, ny: usize) {
+        let mut outside = vec![false; nx * ny];
+        let mut stack = Vec::new();
+        for j in 0..ny {
+            for i in 0..nx {
+                if (i == 0 || j == 0 || i + 1 == nx || j + 1 == ny) && !mask[i + nx * j] {
+                    outside[i + nx * j] = true;
+                    stack.push(i + nx * j);
+                }
+            }
+        }
+        while let Some(l) = stack.pop() {
+            let (i, j) = (l % nx, l / nx);
+            let mut next = Vec::new();
+            if i > 0 {
+                next.push(l - 1);
+            }
+            if i + 1 < nx {
+                next.push(l + 1);
+            }
+            if j > 0 {
+                next.push(l - nx);
+            }
+            if j + 1 < ny {
+                next.push(l + nx);
+            }
+            for n in next {
+                if !mask[n] && !outside[n] {
+                    outside[n] = true;
+                    stack.push(n);
+                }
+            }
+        }
+        for (m, o) in mask.iter_mut().zip(&outside) {
+            *m = *m || !*o;
+        }
+    }
+
+    #[test]
+    fn run_based_hole_filling_equals_a_flood_fill_on_random_slices() {
+        let mut rng = 0x9E3779B97F4A7C15u64;
+        let mut next = || {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            rng
+        };
+        let mut filled_any = 0;
+        for trial in 0..300 {
+            let (nx, ny) = (1 + (next() % 23) as usize, 1 + (next() % 19) as usize);
+            let density = 30 + (trial % 50) as u64;
+            let mask: Vec<bool> = (0..nx * ny).map(|_| next() % 100 < density).collect();
+            let mut want = mask.clone();
+            fill_holes_by_flood(&mut want, nx, ny);
+            let mut got = mask.clone();
+            fill_slice_holes(&mut got, [nx, ny, 1]);
+            assert_eq!(got, want, "{nx}×{ny} trial {trial}");
+            filled_any += (got != mask) as usize;
+        }
+        assert!(filled_any > 20, "{filled_any}");
     }
 
     #[test]
