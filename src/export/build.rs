@@ -258,6 +258,19 @@ pub struct BuildReport {
     pub flags: Vec<super::curation::Flag>,
 }
 
+/// One shard of a case for [`build_case_with`]: how to build its batch and write it.
+struct ShardJob<'a> {
+    family: &'static str,
+    version: u32,
+    meta: super::parquet::ShardMeta,
+    opts: ParquetOptions,
+    /// Summarize the numeric fields into the manifest statistics.
+    sketch: bool,
+    batch: Box<
+        dyn FnOnce() -> Result<(arrow_schema::SchemaRef, arrow_array::RecordBatch)> + Send + 'a,
+    >,
+}
+
 fn entry(root: &Path, family: &str, case_id: &str, version: u32, info: ShardInfo) -> ShardEntry {
     ShardEntry {
         family: family.into(),
@@ -492,55 +505,9 @@ pub fn build_case_with(
         Ok(d.join(format!("{id}.parquet")))
     };
     let tl = &aligned.timeline;
-    let tl_batch = super::timeline_shard::timeline_batch(tl)?;
-    let tl_meta = super::timeline_shard::timeline_meta(tl, &id, &hash);
-    let mut sketches = super::stats::CaseSketches::new();
-    sketches.insert("timeline".into(), super::stats::batch_sketches(&tl_batch));
-    let tl_info = write_shard(
-        &dir("timeline")?,
-        &tl_batch.schema(),
-        [Ok(tl_batch.clone())],
-        &tl_meta,
-        &opts,
-    )?;
-    let mut shards = vec![entry(
-        dataset,
-        "timeline",
-        &id,
-        super::timeline_shard::TIMELINE_SCHEMA_VERSION,
-        tl_info,
-    )];
-    use super::token_shards as ts;
-    let families = [
-        (ts::tast_spec(), ts::tast_batch(tl, tokens)?),
-        (ts::agt_spec(), ts::agt_batch(tokens)?),
-        (ts::pit_spec(), ts::pit_batch(&id, tokens)?),
-    ];
-    for (spec, (schema, batch)) in families {
-        if spec.family != "pit" {
-            sketches.insert(spec.family.clone(), super::stats::batch_sketches(&batch));
-        }
-        let image_opts = ParquetOptions {
-            rows_per_group: if spec.family == "pit" {
-                8
-            } else {
-                opts.rows_per_group
-            },
-            ..opts
-        };
-        let info = write_shard(
-            &dir(&spec.family)?,
-            &schema,
-            [Ok(batch)],
-            &ts::token_meta(&spec, &id),
-            &image_opts,
-        )?;
-        shards.push(entry(dataset, &spec.family, &id, spec.version, info));
-    }
-
-    // Samples, packs, the frames they carry, their image files and the trainer exports.
     use super::sample_shards as ss;
     use super::samples::{case_samples, pack_samples, write_sample_images};
+    use super::token_shards as ts;
     let subject = case.manifest.subject.clone().unwrap_or_else(|| id.clone());
     let split = options.splits.assign(&id, &subject);
     let settings = options.settings();
@@ -566,35 +533,105 @@ pub fn build_case_with(
         }
     }
     let frames = ss::sample_frames(&cs);
-    let training = [
-        (
-            ss::samples_spec(),
-            ss::samples_batch(&prepared, split, &cs, &pack_of)?,
-            1024,
-        ),
-        (
-            ss::packs_spec(),
-            ss::packs_batch(&prepared, split, &cs, &packs)?,
-            256,
-        ),
-        (ss::frames_spec(), ss::frames_batch(&prepared, &frames)?, 16),
-    ];
-    for (spec, (schema, batch), rows_per_group) in training {
-        if spec.family != "frames" {
-            sketches.insert(spec.family.clone(), super::stats::batch_sketches(&batch));
-        }
-        let info = write_shard(
-            &dir(&spec.family)?,
-            &schema,
-            [Ok(batch)],
-            &ss::sample_meta(&spec, &id, &options.samples, &settings),
-            &ParquetOptions {
-                rows_per_group,
-                max_group_bytes: Some(64 << 20),
+
+    // Every shard is built, summarized and written as its own job, in parallel: the
+    // families are independent and each write is one thread's zstd work.
+    let grouped = |rows_per_group: usize| ParquetOptions {
+        rows_per_group,
+        max_group_bytes: Some(64 << 20),
+        ..opts
+    };
+    let (tast_spec, agt_spec, pit_spec) = (ts::tast_spec(), ts::agt_spec(), ts::pit_spec());
+    let (samples_spec, packs_spec, frames_spec) =
+        (ss::samples_spec(), ss::packs_spec(), ss::frames_spec());
+    let sample_meta = |spec| ss::sample_meta(spec, &id, &options.samples, &settings);
+    let jobs: Vec<ShardJob<'_>> = vec![
+        ShardJob {
+            family: "timeline",
+            version: super::timeline_shard::TIMELINE_SCHEMA_VERSION,
+            meta: super::timeline_shard::timeline_meta(tl, &id, &hash),
+            opts,
+            sketch: true,
+            batch: Box::new(|| {
+                let b = super::timeline_shard::timeline_batch(tl)?;
+                Ok((b.schema(), b))
+            }),
+        },
+        ShardJob {
+            family: "tast",
+            version: tast_spec.version,
+            meta: ts::token_meta(&tast_spec, &id),
+            opts,
+            sketch: true,
+            batch: Box::new(|| ts::tast_batch(tl, tokens)),
+        },
+        ShardJob {
+            family: "agt",
+            version: agt_spec.version,
+            meta: ts::token_meta(&agt_spec, &id),
+            opts,
+            sketch: true,
+            batch: Box::new(|| ts::agt_batch(tokens)),
+        },
+        ShardJob {
+            family: "pit",
+            version: pit_spec.version,
+            meta: ts::token_meta(&pit_spec, &id),
+            opts: ParquetOptions {
+                rows_per_group: 8,
                 ..opts
             },
-        )?;
-        shards.push(entry(dataset, &spec.family, &id, spec.version, info));
+            sketch: false,
+            batch: Box::new(|| ts::pit_batch(&id, tokens)),
+        },
+        ShardJob {
+            family: "samples",
+            version: samples_spec.version,
+            meta: sample_meta(&samples_spec),
+            opts: grouped(1024),
+            sketch: true,
+            batch: Box::new(|| ss::samples_batch(&prepared, split, &cs, &pack_of)),
+        },
+        ShardJob {
+            family: "packs",
+            version: packs_spec.version,
+            meta: sample_meta(&packs_spec),
+            opts: grouped(256),
+            sketch: true,
+            batch: Box::new(|| ss::packs_batch(&prepared, split, &cs, &packs)),
+        },
+        ShardJob {
+            family: "frames",
+            version: frames_spec.version,
+            meta: sample_meta(&frames_spec),
+            opts: grouped(16),
+            sketch: false,
+            batch: Box::new(|| ss::frames_batch(&prepared, &frames)),
+        },
+    ];
+    use rayon::prelude::*;
+    let written: Vec<(ShardEntry, Option<_>)> = jobs
+        .into_par_iter()
+        .map(|job| -> Result<_> {
+            let (schema, batch) = (job.batch)()?;
+            let sketch = job.sketch.then(|| super::stats::batch_sketches(&batch));
+            let info = write_shard(
+                &dir(job.family)?,
+                &schema,
+                [Ok(batch)],
+                &job.meta,
+                &job.opts,
+            )?;
+            Ok((entry(dataset, job.family, &id, job.version, info), sketch))
+        })
+        .collect::<Result<_>>()?;
+    let mut sketches = super::stats::CaseSketches::new();
+    let mut shards = Vec::with_capacity(written.len());
+    for (e, sketch) in written {
+        if let Some(sk) = sketch {
+            sketches.insert(e.family.clone(), sk);
+        }
+        shards.push(e);
     }
     let mut files = Vec::new();
     files.extend(write_sample_images(dataset, &id, &prepared, &cs.samples)?);
