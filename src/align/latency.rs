@@ -6,6 +6,7 @@
 //! three lags. Too little motion is refused, not guessed.
 
 use nalgebra::{Quaternion, UnitQuaternion};
+use rayon::prelude::*;
 use serde::Serialize;
 
 /// Search options.
@@ -61,45 +62,64 @@ fn uq(q: [f64; 4]) -> UnitQuaternion<f64> {
     UnitQuaternion::from_quaternion(Quaternion::new(q[0], q[1], q[2], q[3]))
 }
 
-/// Angular speed (deg/s) at the midpoints of consecutive valid samples, resampled linearly
-/// onto `start + k·step` (NaN where no two valid neighbours bracket the time). Also returns
-/// the total rotation.
-fn angular_speed(s: &RotationSignal, start: i64, step: i64, len: usize) -> (Vec<f64>, f64) {
-    let mut t_mid = Vec::with_capacity(s.t_ns.len());
-    let mut w = Vec::with_capacity(s.t_ns.len());
-    let mut total = 0.0;
-    for k in 1..s.t_ns.len() {
-        if !(s.valid[k] && s.valid[k - 1]) {
-            continue;
+/// Angular speed (deg/s) at the midpoints of consecutive valid samples, computed once per
+/// signal and resampled for each search step by [`AngularSpeed::resample`].
+struct AngularSpeed {
+    t_mid: Vec<i64>,
+    w: Vec<f64>,
+    /// Total rotation, degrees.
+    total_deg: f64,
+}
+
+impl AngularSpeed {
+    fn of(s: &RotationSignal) -> AngularSpeed {
+        let mut t_mid = Vec::with_capacity(s.t_ns.len());
+        let mut w = Vec::with_capacity(s.t_ns.len());
+        let mut total_deg = 0.0;
+        for k in 1..s.t_ns.len() {
+            if !(s.valid[k] && s.valid[k - 1]) {
+                continue;
+            }
+            let dt = (s.t_ns[k] - s.t_ns[k - 1]) as f64 * 1e-9;
+            if dt <= 0.0 || dt > 0.1 {
+                continue;
+            }
+            let a = uq(s.rotation_wxyz[k - 1])
+                .angle_to(&uq(s.rotation_wxyz[k]))
+                .to_degrees();
+            total_deg += a;
+            t_mid.push(s.t_ns[k - 1] + (s.t_ns[k] - s.t_ns[k - 1]) / 2);
+            w.push(a / dt);
         }
-        let dt = (s.t_ns[k] - s.t_ns[k - 1]) as f64 * 1e-9;
-        if dt <= 0.0 || dt > 0.1 {
-            continue;
-        }
-        let a = uq(s.rotation_wxyz[k - 1])
-            .angle_to(&uq(s.rotation_wxyz[k]))
-            .to_degrees();
-        total += a;
-        t_mid.push(s.t_ns[k - 1] + (s.t_ns[k] - s.t_ns[k - 1]) / 2);
-        w.push(a / dt);
-    }
-    let mut out = vec![f64::NAN; len];
-    let mut j = 0usize;
-    for (k, o) in out.iter_mut().enumerate() {
-        let t = start + k as i64 * step;
-        while j + 1 < t_mid.len() && t_mid[j + 1] < t {
-            j += 1;
-        }
-        if j + 1 < t_mid.len()
-            && t_mid[j] <= t
-            && t <= t_mid[j + 1]
-            && t_mid[j + 1] - t_mid[j] <= 100_000_000
-        {
-            let f = (t - t_mid[j]) as f64 / (t_mid[j + 1] - t_mid[j]) as f64;
-            *o = w[j] + (w[j + 1] - w[j]) * f;
+        AngularSpeed {
+            t_mid,
+            w,
+            total_deg,
         }
     }
-    (out, total)
+
+    /// The speed resampled linearly onto `start + k·step`, `k < len` (NaN where no two
+    /// midpoints at most 100 ms apart bracket the time).
+    fn resample(&self, start: i64, step: i64, len: usize) -> Vec<f64> {
+        let (t_mid, w) = (&self.t_mid, &self.w);
+        let mut out = vec![f64::NAN; len];
+        let mut j = 0usize;
+        for (k, o) in out.iter_mut().enumerate() {
+            let t = start + k as i64 * step;
+            while j + 1 < t_mid.len() && t_mid[j + 1] < t {
+                j += 1;
+            }
+            if j + 1 < t_mid.len()
+                && t_mid[j] <= t
+                && t <= t_mid[j + 1]
+                && t_mid[j + 1] - t_mid[j] <= 100_000_000
+            {
+                let f = (t - t_mid[j]) as f64 / (t_mid[j + 1] - t_mid[j]) as f64;
+                *o = w[j] + (w[j + 1] - w[j]) * f;
+            }
+        }
+        out
+    }
 }
 
 /// Normalised correlation of `a[k]` with `b[k − lag]` over the samples where both exist.
@@ -110,22 +130,28 @@ fn correlation(a: &[f64], b: &[f64], lag: isize) -> f64 {
 /// [`correlation`] over the samples `k ∈ range` of `a` only.
 fn correlation_in(a: &[f64], b: &[f64], lag: isize, range: std::ops::Range<usize>) -> f64 {
     let (mut n, mut sa, mut sb, mut saa, mut sbb, mut sab) = (0f64, 0f64, 0f64, 0f64, 0f64, 0f64);
-    let start = range.start;
-    for (k, &x) in a[range].iter().enumerate().map(|(k, x)| (k + start, x)) {
-        let i = k as isize - lag;
-        if i < 0 || i as usize >= b.len() {
-            continue;
+    // The part of `range` where `b[k − lag]` exists, as two aligned slices.
+    let lo = range.start.max(lag.max(0) as usize);
+    let hi = range
+        .end
+        .min(a.len())
+        .min((b.len() as isize + lag).max(0) as usize);
+    if lo < hi {
+        let (xs, ys) = (
+            &a[lo..hi],
+            &b[(lo as isize - lag) as usize..(hi as isize - lag) as usize],
+        );
+        for (&x, &y) in xs.iter().zip(ys) {
+            if x.is_nan() || y.is_nan() {
+                continue;
+            }
+            n += 1.0;
+            sa += x;
+            sb += y;
+            saa += x * x;
+            sbb += y * y;
+            sab += x * y;
         }
-        let y = b[i as usize];
-        if x.is_nan() || y.is_nan() {
-            continue;
-        }
-        n += 1.0;
-        sa += x;
-        sb += y;
-        saa += x * x;
-        sbb += y * y;
-        sab += x * y;
     }
     if n < 100.0 {
         return f64::NAN;
@@ -181,18 +207,21 @@ pub fn estimate_latency(
             (4 * options.search_ns) as f64 * 1e-9
         ));
     }
-    type Searched = (Vec<(i64, f64)>, f64, Vec<f64>, Vec<f64>);
+    type Searched = (Vec<(i64, f64)>, Vec<f64>, Vec<f64>);
+    let (tracker_speed, robot_speed) = (AngularSpeed::of(tracker), AngularSpeed::of(robot));
     let search = |step: i64, centre: i64, half: i64| -> Result<Searched, String> {
         let len = ((end - start) / step) as usize;
-        let (a, motion) = angular_speed(tracker, start, step, len);
-        let (b, _) = angular_speed(robot, start, step, len);
+        let a = tracker_speed.resample(start, step, len);
+        let b = robot_speed.resample(start, step, len);
         let lags = (centre - half) / step..=(centre + half) / step;
         let curve: Vec<(i64, f64)> = lags
+            .into_par_iter()
             .map(|l| (l * step, correlation(&a, &b, l as isize)))
             .collect();
-        Ok((curve, motion, a, b))
+        Ok((curve, a, b))
     };
-    let (coarse, motion_deg, _, _) = search(10_000_000, 0, options.search_ns)?;
+    let motion_deg = tracker_speed.total_deg;
+    let (coarse, _, _) = search(10_000_000, 0, options.search_ns)?;
     if motion_deg < options.min_motion_deg {
         return Err(format!(
             "too little motion to estimate the latency: the end-effector turns {motion_deg:.1}° in total (at least {}° needed)",
@@ -206,7 +235,7 @@ pub fn estimate_latency(
             .max_by(|x, y| x.1.total_cmp(&y.1))
     };
     let (coarse_lag, _) = best(&coarse).ok_or("no overlap at any lag")?;
-    let (fine, _, a, b) = search(1_000_000, coarse_lag, 15_000_000)?;
+    let (fine, a, b) = search(1_000_000, coarse_lag, 15_000_000)?;
     let (mut lag, peak) = best(&fine).ok_or("no overlap at any fine lag")?;
     if peak < options.min_correlation {
         return Err(format!(
@@ -222,7 +251,7 @@ pub fn estimate_latency(
     for q in 0..4 {
         let range = q * quarter..(q + 1) * quarter;
         let curve: Vec<(i64, f64)> = fine
-            .iter()
+            .par_iter()
             .map(|&(l, _)| {
                 (
                     l,

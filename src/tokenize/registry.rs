@@ -73,7 +73,12 @@ impl Quantizer {
 
     /// Digits of a bin index in its token.
     pub(crate) fn digits(&self) -> usize {
-        (self.bins - 1).max(1).to_string().len()
+        let (mut n, mut d) = ((self.bins - 1).max(1), 1);
+        while n >= 10 {
+            n /= 10;
+            d += 1;
+        }
+        d
     }
 
     /// The token of bin `b`, e.g. `<POS_0512>`.

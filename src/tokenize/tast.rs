@@ -64,7 +64,10 @@ pub fn depth_summaries(index: &RgbdIndex, depth_scale_m: f64) -> Result<Vec<Dept
         .frames
         .par_iter()
         .map_init(
-            || (DepthBuffers::default(), vec![0u32; 1 << 16]),
+            || -> (DepthBuffers, Box<[u32; 1 << 16]>) {
+                // An array indexed by a u16: the compiler drops the bounds checks.
+                (DepthBuffers::default(), Box::new([0u32; 1 << 16]))
+            },
             |(buffers, hist), f| {
                 let be = buffers.decode_be(f)?;
                 let pixels = be.len() / 2;

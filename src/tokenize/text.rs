@@ -125,9 +125,28 @@ impl TokenWriter {
 
     /// Appends the token of bin `b` of `q`.
     pub fn bin(&mut self, q: &Quantizer, b: u32) {
-        use std::fmt::Write;
-        let width = q.digits();
-        let _ = write!(self.text, "<{}_{:0width$}>", q.prefix, b);
+        // `<PREFIX_0042>` by hand: `write!` with a width costs several times more, and a
+        // case writes millions of these.
+        const MAX: usize = 10; // digits of u32::MAX
+        let width = q.digits().min(MAX);
+        let mut digits = [b'0'; MAX];
+        let (mut n, mut first) = (b, MAX);
+        loop {
+            first -= 1;
+            digits[first] = b'0' + (n % 10) as u8;
+            n /= 10;
+            if n == 0 {
+                break;
+            }
+        }
+        first = first.min(MAX - width);
+        self.text.reserve(q.prefix.len() + MAX + 3);
+        self.text.push('<');
+        self.text.push_str(&q.prefix);
+        self.text.push('_');
+        self.text
+            .extend(digits[first..].iter().map(|&d| char::from(d)));
+        self.text.push('>');
         self.tokens += 1;
     }
 
@@ -172,6 +191,18 @@ pub fn split_tokens(text: &str) -> std::result::Result<Vec<(usize, &str)>, (usiz
 mod tests {
     use super::*;
     use crate::tokenize::registry::quantizer;
+
+    #[test]
+    fn bin_tokens_are_the_registry_tokens() {
+        for q in crate::tokenize::registry::QUANTIZERS.iter() {
+            for b in [0, 1, 9, 10, 99, 100, 1000, q.bins / 2, q.bins - 1] {
+                let b = b.min(q.bins - 1);
+                let mut w = TokenWriter::default();
+                w.bin(q, b);
+                assert_eq!(w.text, q.token(b));
+            }
+        }
+    }
 
     #[test]
     fn the_writer_bins_values_and_counts_out_of_range_ones() {
