@@ -142,7 +142,7 @@ impl TokenWriter {
         first = first.min(MAX - width);
         self.text.reserve(q.prefix.len() + MAX + 3);
         self.text.push('<');
-        self.text.push_str(&q.prefix);
+        self.text.push_str(q.prefix);
         self.text.push('_');
         self.text
             .extend(digits[first..].iter().map(|&d| char::from(d)));
