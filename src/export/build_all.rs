@@ -282,22 +282,41 @@ pub fn build_or_skip(
     stage: &(dyn Fn(&'static str) + Sync),
 ) -> Result<(CaseBuild, f64)> {
     let t = Instant::now();
-    stage("hashing inputs");
     let id = CaseManifest::read(case_dir)?.case_id;
-    let hash = input_hash(case_dir, options)?;
-    if !force
-        && let Ok(m) = Manifest::read(dataset)
-        && m.inputs.get(&id) == Some(&hash)
-        && outputs_complete(dataset, &m, &id)
-    {
-        return Ok((
-            CaseBuild::UpToDate { case_id: id },
-            t.elapsed().as_secs_f64(),
-        ));
-    }
-    let inputs_s = t.elapsed().as_secs_f64();
-    stage("building");
-    let report = build_case_with(case_dir, dataset, options)?;
+    // Inputs are hashed before building only when the dataset already holds complete
+    // outputs of this case from some inputs (the skip check); a new or forced case is hashed
+    // beside its build.
+    let recorded = (!force)
+        .then(|| Manifest::read(dataset).ok())
+        .flatten()
+        .and_then(|m| {
+            let h = m.inputs.get(&id).cloned()?;
+            outputs_complete(dataset, &m, &id).then_some(h)
+        });
+    let (hash, report, inputs_s) = match recorded {
+        Some(recorded) => {
+            stage("hashing inputs");
+            let hash = input_hash(case_dir, options)?;
+            if hash == recorded {
+                return Ok((
+                    CaseBuild::UpToDate { case_id: id },
+                    t.elapsed().as_secs_f64(),
+                ));
+            }
+            let inputs_s = t.elapsed().as_secs_f64();
+            stage("building");
+            (hash, build_case_with(case_dir, dataset, options)?, inputs_s)
+        }
+        None => {
+            stage("building");
+            let (hash, report) = rayon::join(
+                || input_hash(case_dir, options),
+                || build_case_with(case_dir, dataset, options),
+            );
+            let report = report?;
+            (hash?, report, 0.0)
+        }
+    };
     // Recorded only if the manifest still lists what this build wrote (a concurrent build of
     // the same case may have replaced it).
     with_manifest_locked(dataset, |m| {

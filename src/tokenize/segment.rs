@@ -93,8 +93,9 @@ pub struct BoneDescriptor {
 pub struct BoneSegmentation {
     /// CT grid size `[i, j, k]`.
     pub dims: [usize; 3],
-    /// One label per CT voxel, i fastest: 0 background, 1 femur, 2 tibia.
-    pub labels: Vec<u8>,
+    /// The labelled voxels as runs along the first index axis, in linear-index order
+    /// (background is every voxel no run covers); [`BoneSegmentation::labels`] expands them.
+    pub runs: Vec<LabelRun>,
     /// Threshold used, HU.
     pub threshold_hu: f32,
     /// True when one component held both bones and was split by the joint plane.
@@ -107,59 +108,210 @@ pub struct BoneSegmentation {
     pub other_components: usize,
 }
 
-/// Connected components of a mask: `0` background, `1..=sizes.len()` component ids.
+/// Voxels `start..end` along `i` of grid row `row = j + dims[1]·k`, all with one label.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LabelRun {
+    /// `j + dims[1]·k`.
+    pub row: u32,
+    /// First `i`.
+    pub start: u32,
+    /// One past the last `i`.
+    pub end: u32,
+    /// [`LABEL_FEMUR`] or [`LABEL_TIBIA`].
+    pub label: u8,
+}
+
+impl BoneSegmentation {
+    /// One label per CT voxel, i fastest: 0 background, 1 femur, 2 tibia.
+    pub fn labels(&self) -> Vec<u8> {
+        let [nx, ny, nz] = self.dims;
+        let mut out = vec![LABEL_BACKGROUND; nx * ny * nz];
+        for r in &self.runs {
+            let at = r.row as usize * nx;
+            out[at + r.start as usize..at + r.end as usize].fill(r.label);
+        }
+        out
+    }
+}
+
+/// Foreground of a volume as runs along `i`: `(row, start, end)` with `row = j + ny·k`,
+/// sorted by row then start (linear-index order). A knee CT is mostly background, so every
+/// stage after thresholding works on runs, never on a voxel-sized array.
+struct RunVolume {
+    dims: [usize; 3],
+    runs: Vec<(u32, u32, u32)>,
+    /// First run of each row; one past the last at the end (`ny·nz + 1` entries).
+    row_start: Vec<u32>,
+}
+
+impl RunVolume {
+    /// From runs in linear-index order.
+    fn new(dims: [usize; 3], runs: Vec<(u32, u32, u32)>) -> RunVolume {
+        let rows = dims[1] * dims[2];
+        let mut row_start = Vec::with_capacity(rows + 1);
+        let mut r = 0usize;
+        for row in 0..rows {
+            while r < runs.len() && (runs[r].0 as usize) < row {
+                r += 1;
+            }
+            row_start.push(r as u32);
+        }
+        row_start.push(runs.len() as u32);
+        RunVolume {
+            dims,
+            runs,
+            row_start,
+        }
+    }
+
+    /// The runs of a voxel mask (tests and small grids).
+    #[cfg(test)]
+    fn from_mask(mask: &[bool], dims: [usize; 3]) -> RunVolume {
+        let mut runs = Vec::new();
+        for (row, line) in mask.chunks_exact(dims[0]).enumerate() {
+            push_runs(&mut runs, row as u32, line);
+        }
+        RunVolume::new(dims, runs)
+    }
+
+    fn row(&self, row: usize) -> std::ops::Range<usize> {
+        self.row_start[row] as usize..self.row_start[row + 1] as usize
+    }
+
+    /// Index of the run holding voxel `(i, j, k)`, if any.
+    fn run_at(&self, i: usize, j: usize, k: usize) -> Option<usize> {
+        let range = self.row(j + self.dims[1] * k);
+        let runs = &self.runs[range.clone()];
+        let p = runs.partition_point(|&(_, _, end)| end as usize <= i);
+        (p < runs.len() && runs[p].1 as usize <= i).then_some(range.start + p)
+    }
+}
+
+/// Appends the runs of `true` in `line` (row `row`).
+fn push_runs(runs: &mut Vec<(u32, u32, u32)>, row: u32, line: &[bool]) {
+    let mut i = 0;
+    while i < line.len() {
+        match line[i..].iter().position(|&m| m) {
+            None => break,
+            Some(d) => i += d,
+        }
+        let len = line[i..].iter().position(|&m| !m).unwrap_or(line.len() - i);
+        runs.push((row, i as u32, (i + len) as u32));
+        i += len;
+    }
+}
+
+/// Connected components of a run volume: `1..=sizes.len()` component ids per run.
 struct Components {
-    ids: Vec<u32>,
+    volume: RunVolume,
+    /// Component id of each run.
+    run_ids: Vec<u32>,
     /// Voxels of component `id` at `sizes[id - 1]`.
     sizes: Vec<usize>,
 }
 
-/// 6-connected components of `mask` over `dims`, numbered in scan order (iterative fill).
-fn components(mask: &[bool], dims: [usize; 3]) -> Components {
-    let [nx, ny, nz] = dims;
-    let (sy, sz) = (nx, nx * ny);
-    let mut ids = vec![0u32; mask.len()];
-    let mut sizes = Vec::new();
-    let mut stack = Vec::new();
-    for start in 0..mask.len() {
-        if !mask[start] || ids[start] != 0 {
-            continue;
+impl Components {
+    /// Component id at voxel `(i, j, k)`, 0 for background.
+    fn id_at(&self, i: usize, j: usize, k: usize) -> u32 {
+        self.volume.run_at(i, j, k).map_or(0, |r| self.run_ids[r])
+    }
+}
+
+/// 6-connected components of `volume`, numbered in scan order: runs that share a column
+/// with a run of the previous row (`j − 1`) or slice (`k − 1`) are joined (union-find).
+fn components(volume: RunVolume) -> Components {
+    let [_, ny, nz] = volume.dims;
+    let n = volume.runs.len();
+    let mut parent: Vec<u32> = (0..n as u32).collect();
+    fn root(parent: &mut [u32], mut r: u32) -> u32 {
+        while parent[r as usize] != r {
+            parent[r as usize] = parent[parent[r as usize] as usize];
+            r = parent[r as usize];
         }
-        let id = sizes.len() as u32 + 1;
-        ids[start] = id;
-        stack.push(start);
-        let mut size = 0usize;
-        while let Some(l) = stack.pop() {
-            size += 1;
-            let (i, j, k) = (l % nx, (l / sy) % ny, l / sz);
-            let mut visit = |n: usize| {
-                if mask[n] && ids[n] == 0 {
-                    ids[n] = id;
-                    stack.push(n);
+        r
+    }
+    let runs = &volume.runs;
+    let join_rows =
+        |parent: &mut Vec<u32>, above: std::ops::Range<usize>, here: std::ops::Range<usize>| {
+            let (mut p, mut q) = (above.start, here.start);
+            while p < above.end && q < here.end {
+                let (_, pa, pb) = runs[p];
+                let (_, qa, qb) = runs[q];
+                if pa < qb && qa < pb {
+                    let (rp, rq) = (root(parent, p as u32), root(parent, q as u32));
+                    if rp != rq {
+                        parent[rp.max(rq) as usize] = rp.min(rq);
+                    }
                 }
-            };
-            if i > 0 {
-                visit(l - 1);
+                if pb <= qb {
+                    p += 1;
+                } else {
+                    q += 1;
+                }
             }
-            if i + 1 < nx {
-                visit(l + 1);
+        };
+    for k in 0..nz {
+        for j in 0..ny {
+            let row = j + ny * k;
+            let here = volume.row(row);
+            if here.is_empty() {
+                continue;
             }
             if j > 0 {
-                visit(l - sy);
-            }
-            if j + 1 < ny {
-                visit(l + sy);
+                join_rows(&mut parent, volume.row(row - 1), here.clone());
             }
             if k > 0 {
-                visit(l - sz);
-            }
-            if k + 1 < nz {
-                visit(l + sz);
+                join_rows(&mut parent, volume.row(row - ny), here);
             }
         }
-        sizes.push(size);
     }
-    Components { ids, sizes }
+    // Ids in scan order: a component's first run in linear order is where it starts.
+    let mut id_of_root = vec![0u32; n];
+    let mut run_ids = Vec::with_capacity(n);
+    let mut sizes = Vec::new();
+    for (r, &(_, a, b)) in volume.runs.iter().enumerate() {
+        let rt = root(&mut parent, r as u32) as usize;
+        if id_of_root[rt] == 0 {
+            sizes.push(0);
+            id_of_root[rt] = sizes.len() as u32;
+        }
+        let id = id_of_root[rt];
+        run_ids.push(id);
+        sizes[id as usize - 1] += (b - a) as usize;
+    }
+    Components {
+        volume,
+        run_ids,
+        sizes,
+    }
+}
+
+/// The thresholded, hole-filled foreground of `ct` as runs, slice by slice in parallel (one
+/// slice-sized mask per thread).
+fn foreground_runs(ct: &Volume, threshold_hu: f32, fill_holes: bool) -> RunVolume {
+    let [nx, ny, nz] = ct.geometry.dims;
+    let per_slice: Vec<Vec<(u32, u32, u32)>> = ct
+        .voxels
+        .par_chunks(nx * ny)
+        .enumerate()
+        .map_init(
+            || (vec![false; nx * ny], SliceRuns::default()),
+            |(mask, holes), (k, slice)| {
+                for (m, &v) in mask.iter_mut().zip(slice) {
+                    *m = v >= threshold_hu;
+                }
+                if fill_holes {
+                    holes.fill_holes(mask, nx, ny);
+                }
+                let mut runs = Vec::new();
+                for (j, line) in mask.chunks_exact(nx).enumerate() {
+                    push_runs(&mut runs, (j + ny * k) as u32, line);
+                }
+                runs
+            },
+        )
+        .collect();
+    RunVolume::new([nx, ny, nz], per_slice.concat())
 }
 
 /// Sets background pixels of each `k` slice that are not 4-connected to its border.
@@ -168,6 +320,7 @@ fn components(mask: &[bool], dims: [usize; 3]) -> Components {
 /// that overlap are joined (union-find), a run on the border marks its set as outside, and
 /// the runs of the remaining sets are filled. A CT slice is mostly background, so this is
 /// about ten times faster than a pixel flood fill.
+#[cfg(test)]
 fn fill_slice_holes(mask: &mut [bool], dims: [usize; 3]) {
     let [nx, ny, _] = dims;
     if nx == 0 || ny == 0 {
@@ -302,11 +455,11 @@ impl<'a> Locator<'a> {
 
     /// Component id at `p` or at the nearest labelled voxel within the search radius (ties:
     /// lower linear index); `None` when there is none.
-    fn component_near(&self, ids: &[u32], p: &Vector3<f64>) -> Option<u32> {
+    fn component_near(&self, comps: &Components, p: &Vector3<f64>) -> Option<u32> {
         let dims = self.geometry.dims;
         let c = self.index_from_lps.transform_point(&Point3::from(*p));
         let spacing = self.geometry.spacing_mm();
-        let mut best: Option<(f64, usize)> = None;
+        let mut best: Option<(f64, usize, u32)> = None;
         let mut lo = [0usize; 3];
         let mut hi = [0usize; 3];
         for a in 0..3 {
@@ -325,21 +478,22 @@ impl<'a> Locator<'a> {
             for j in lo[1]..=hi[1] {
                 for i in lo[0]..=hi[0] {
                     let l = self.geometry.linear(i, j, k);
-                    if ids[l] == 0 {
+                    let id = comps.id_at(i, j, k);
+                    if id == 0 {
                         continue;
                     }
                     let q = self.geometry.index_to_lps([i as f64, j as f64, k as f64]);
                     let d = (q.coords - p).norm();
                     let own = [i, j, k] == own_voxel;
                     if (d <= self.search_mm || own)
-                        && best.is_none_or(|(bd, bl)| d < bd || (d == bd && l < bl))
+                        && best.is_none_or(|(bd, bl, _)| d < bd || (d == bd && l < bl))
                     {
-                        best = Some((d, l));
+                        best = Some((d, l, id));
                     }
                 }
             }
         }
-        best.map(|(_, l)| ids[l])
+        best.map(|(_, _, id)| id)
     }
 
     /// The component most of `bone`'s landmarks (except the reference) fall in.
@@ -350,7 +504,7 @@ impl<'a> Locator<'a> {
                 continue;
             }
             let p = Vector3::from(l.position_mm);
-            if let Some(id) = self.component_near(&comps.ids, &p) {
+            if let Some(id) = self.component_near(comps, &p) {
                 *votes.entry(id).or_default() += 1;
             }
         }
@@ -419,11 +573,7 @@ pub fn segment_bones(ct: &Volume, plan: &Plan, opts: &SegmentOptions) -> Result<
     let reference = knee_centre(plan)?;
     let locator = Locator::new(&ct.geometry, opts.landmark_search_mm)?;
 
-    let mut mask: Vec<bool> = ct.voxels.iter().map(|&v| v >= opts.threshold_hu).collect();
-    if opts.fill_holes {
-        fill_slice_holes(&mut mask, dims);
-    }
-    let comps = components(&mask, dims);
+    let comps = components(foreground_runs(ct, opts.threshold_hu, opts.fill_holes));
     let refuse = |bone: Bone, why: &str| {
         Error::Config(format!(
             "segmentation: no {} found at threshold {} HU: {why}",
@@ -439,7 +589,7 @@ pub fn segment_bones(ct: &Volume, plan: &Plan, opts: &SegmentOptions) -> Result<
         .vote(plan, Bone::Tibia, &comps)
         .ok_or_else(|| refuse(Bone::Tibia, no_bone))?;
 
-    let mut labels = vec![LABEL_BACKGROUND; n];
+    let mut runs: Vec<LabelRun> = Vec::new();
     let mut used_other = 0usize; // counted pieces that are neither bone
     let split = femur_c == tibia_c;
     if split {
@@ -456,35 +606,52 @@ pub fn segment_bones(ct: &Volume, plan: &Plan, opts: &SegmentOptions) -> Result<
             Some(l) => (reference + Vector3::from(l.position_mm)) / 2.0,
             None => (fm + tm) / 2.0,
         };
-        let side = |l: usize| {
-            let (i, j, k) = (
-                l % dims[0],
-                (l / dims[0]) % dims[1],
-                l / (dims[0] * dims[1]),
-            );
-            let p = ct.geometry.index_to_lps([i as f64, j as f64, k as f64]);
+        let side = |i: u32, row: u32| {
+            let (j, k) = (row as usize % dims[1], row as usize / dims[1]);
+            let p = ct.geometry.index_to_lps([f64::from(i), j as f64, k as f64]);
             (p.coords - point).dot(&axis) >= 0.0
         };
-        let above: Vec<bool> = (0..n).map(|l| comps.ids[l] == femur_c && side(l)).collect();
-        let below: Vec<bool> = (0..n)
-            .map(|l| comps.ids[l] == femur_c && !side(l))
-            .collect();
+        // Each run of the bridged component, cut where it crosses the split plane.
+        let (mut above, mut below) = (Vec::new(), Vec::new());
+        for (&(row, a, b), &id) in comps.volume.runs.iter().zip(&comps.run_ids) {
+            if id != femur_c {
+                continue;
+            }
+            let mut i = a;
+            while i < b {
+                let up = side(i, row);
+                let mut e = i + 1;
+                while e < b && side(e, row) == up {
+                    e += 1;
+                }
+                if up { &mut above } else { &mut below }.push((row, i, e));
+                i = e;
+            }
+        }
         for (bone, half, label) in [
             (Bone::Femur, above, LABEL_FEMUR),
             (Bone::Tibia, below, LABEL_TIBIA),
         ] {
-            let sub = components(&half, dims);
+            let sub = components(RunVolume::new(dims, half));
             let c = locator.vote(plan, bone, &sub).ok_or_else(|| {
                 refuse(
                     bone,
                     "its landmarks find no bone on its side of the joint split",
                 )
             })?;
-            for (lab, &id) in labels.iter_mut().zip(&sub.ids) {
-                if id == c {
-                    *lab = label;
-                }
-            }
+            runs.extend(
+                sub.volume
+                    .runs
+                    .iter()
+                    .zip(&sub.run_ids)
+                    .filter(|&(_, &id)| id == c)
+                    .map(|(&(row, start, end), _)| LabelRun {
+                        row,
+                        start,
+                        end,
+                        label,
+                    }),
+            );
             used_other += sub
                 .sizes
                 .iter()
@@ -492,14 +659,25 @@ pub fn segment_bones(ct: &Volume, plan: &Plan, opts: &SegmentOptions) -> Result<
                 .filter(|&(i, &s)| i as u32 + 1 != c && s >= opts.min_component_voxels)
                 .count();
         }
+        runs.sort_unstable_by_key(|r| (r.row, r.start));
     } else {
-        for (lab, &id) in labels.iter_mut().zip(&comps.ids) {
-            if id == femur_c {
-                *lab = LABEL_FEMUR;
-            } else if id == tibia_c {
-                *lab = LABEL_TIBIA;
-            }
-        }
+        runs.extend(comps.volume.runs.iter().zip(&comps.run_ids).filter_map(
+            |(&(row, start, end), &id)| {
+                let label = if id == femur_c {
+                    LABEL_FEMUR
+                } else if id == tibia_c {
+                    LABEL_TIBIA
+                } else {
+                    return None;
+                };
+                Some(LabelRun {
+                    row,
+                    start,
+                    end,
+                    label,
+                })
+            },
+        ));
     }
     let other_components = used_other
         + comps
@@ -511,13 +689,13 @@ pub fn segment_bones(ct: &Volume, plan: &Plan, opts: &SegmentOptions) -> Result<
                 id != femur_c && id != tibia_c && s >= opts.min_component_voxels
             })
             .count();
-    let femur = describe(&labels, LABEL_FEMUR, &ct.geometry, &reference)
+    let femur = describe(&runs, LABEL_FEMUR, &ct.geometry, &reference)
         .ok_or_else(|| refuse(Bone::Femur, "its component is empty"))?;
-    let tibia = describe(&labels, LABEL_TIBIA, &ct.geometry, &reference)
+    let tibia = describe(&runs, LABEL_TIBIA, &ct.geometry, &reference)
         .ok_or_else(|| refuse(Bone::Tibia, "its component is empty"))?;
     Ok(BoneSegmentation {
         dims,
-        labels,
+        runs,
         threshold_hu: opts.threshold_hu,
         split_at_joint: split,
         femur,
@@ -526,30 +704,50 @@ pub fn segment_bones(ct: &Volume, plan: &Plan, opts: &SegmentOptions) -> Result<
     })
 }
 
-/// Descriptor of the voxels labelled `label` (`None` when there are none).
+/// Descriptor of the voxels labelled `label` (`None` when there are none). Moments are
+/// summed run by run in index space in closed form (a run's voxels are consecutive `i`) and
+/// mapped to LPS by the grid's affine.
 fn describe(
-    labels: &[u8],
+    runs: &[LabelRun],
     label: u8,
     geometry: &VolumeGeometry,
     reference: &Vector3<f64>,
 ) -> Option<BoneDescriptor> {
-    let [nx, ny, _] = geometry.dims;
-    let point = |l: usize| {
-        let (i, j, k) = (l % nx, (l / nx) % ny, l / (nx * ny));
-        geometry.index_to_lps([i as f64, j as f64, k as f64]).coords
-    };
-    let members: Vec<usize> = (0..labels.len()).filter(|&l| labels[l] == label).collect();
-    if members.is_empty() {
+    let ny = geometry.dims[1];
+    // (mean i of the run, j, k, voxels) of each run.
+    let members: Vec<(f64, f64, f64, f64, &LabelRun)> = runs
+        .iter()
+        .filter(|r| r.label == label && r.end > r.start)
+        .map(|r| {
+            let (j, k) = (r.row as usize % ny, r.row as usize / ny);
+            let len = f64::from(r.end - r.start);
+            let i_mean = f64::from(r.start) + (len - 1.0) / 2.0;
+            (i_mean, j as f64, k as f64, len, r)
+        })
+        .collect();
+    let voxels: usize = members.iter().map(|m| m.3 as usize).sum();
+    if voxels == 0 {
         return None;
     }
-    let count = members.len() as f64;
-    let mean = members.iter().map(|&l| point(l)).sum::<Vector3<f64>>() / count;
-    let mut cov = Matrix3::zeros();
-    for &l in &members {
-        let d = point(l) - mean;
-        cov += d * d.transpose();
+    let count = voxels as f64;
+    let mu = members
+        .iter()
+        .map(|&(i, j, k, len, _)| Vector3::new(i, j, k) * len)
+        .sum::<Vector3<f64>>()
+        / count;
+    let mut m2 = Matrix3::zeros();
+    for &(i, j, k, len, _) in &members {
+        let d = Vector3::new(i, j, k) - mu;
+        m2 += d * d.transpose() * len;
+        // The spread of i within the run: Σ (i − ī)² over `len` consecutive integers.
+        m2[(0, 0)] += (len * len * len - len) / 12.0;
     }
-    cov /= count;
+    let lps = geometry
+        .lps_from_index
+        .fixed_view::<3, 3>(0, 0)
+        .into_owned();
+    let cov = lps * (m2 / count) * lps.transpose();
+    let mean = geometry.index_to_lps([mu.x, mu.y, mu.z]).coords;
     let eig = SymmetricEigen::new(cov);
     let mut order = [0usize, 1, 2];
     order.sort_by(|&a, &b| {
@@ -567,13 +765,16 @@ fn describe(
     let e1 = fix_sign(eig.eigenvectors.column(order[1]).normalize());
     let e2 = e0.cross(&e1).normalize();
     let axes = [e0, e1, e2];
+    // A projection is linear along a run: its extremes are at the run's end voxels.
     let mut extents = [[f64::INFINITY, f64::NEG_INFINITY]; 3];
-    for &l in &members {
-        let d = point(l) - mean;
-        for (e, a) in extents.iter_mut().zip(&axes) {
-            let t = d.dot(a);
-            e[0] = e[0].min(t);
-            e[1] = e[1].max(t);
+    for &(_, j, k, _, r) in &members {
+        for i in [r.start, r.end - 1] {
+            let d = geometry.index_to_lps([f64::from(i), j, k]).coords - mean;
+            for (e, a) in extents.iter_mut().zip(&axes) {
+                let t = d.dot(a);
+                e[0] = e[0].min(t);
+                e[1] = e[1].max(t);
+            }
         }
     }
     let voxel_ml = geometry
@@ -583,7 +784,7 @@ fn describe(
         .abs()
         / 1000.0;
     Some(BoneDescriptor {
-        voxels: members.len(),
+        voxels,
         volume_ml: count * voxel_ml,
         centroid_mm: (mean - reference).into(),
         principal_axes: axes.map(|a| a.into()),
@@ -677,15 +878,61 @@ mod tests {
         (inside, sum / count)
     }
 
+    /// Mean, covariance and axis extents voxel by voxel, as the run sums must give them.
+    #[test]
+    fn run_moments_equal_voxel_by_voxel_moments() {
+        let (_, plan, ct) = testkit::knee_ct(2.0, true);
+        let seg = segment_bones(&ct, &plan, &SegmentOptions::default()).unwrap();
+        let labels = seg.labels();
+        let reference = knee_centre(&plan).unwrap();
+        let g = &ct.geometry;
+        let [nx, ny, _] = g.dims;
+        for (label, d) in [(LABEL_FEMUR, &seg.femur), (LABEL_TIBIA, &seg.tibia)] {
+            let pts: Vec<Vector3<f64>> = (0..labels.len())
+                .filter(|&l| labels[l] == label)
+                .map(|l| {
+                    let (i, j, k) = (l % nx, (l / nx) % ny, l / (nx * ny));
+                    g.index_to_lps([i as f64, j as f64, k as f64]).coords
+                })
+                .collect();
+            assert_eq!(pts.len(), d.voxels);
+            let mean = pts.iter().sum::<Vector3<f64>>() / pts.len() as f64;
+            assert!((mean - reference - Vector3::from(d.centroid_mm)).norm() < 1e-9);
+            let cov = pts
+                .iter()
+                .map(|p| (p - mean) * (p - mean).transpose())
+                .sum::<Matrix3<f64>>()
+                / pts.len() as f64;
+            for (a, sd) in d.principal_axes.iter().zip(d.axis_sd_mm) {
+                let a = Vector3::from(*a);
+                assert!(((a.transpose() * cov * a)[0].sqrt() - sd).abs() < 1e-6);
+            }
+            for (a, e) in d.principal_axes.iter().zip(d.extents_mm) {
+                let t: Vec<f64> = pts
+                    .iter()
+                    .map(|p| (p - mean).dot(&Vector3::from(*a)))
+                    .collect();
+                let (lo, hi) = t
+                    .iter()
+                    .fold((f64::MAX, f64::MIN), |(l, h), &v| (l.min(v), h.max(v)));
+                assert!(
+                    (lo - e[0]).abs() < 1e-9 && (hi - e[1]).abs() < 1e-9,
+                    "{e:?} vs {lo} {hi}"
+                );
+            }
+        }
+    }
+
     #[test]
     fn descriptors_match_the_analytic_knee() {
         let (anatomy, plan, ct) = testkit::knee_ct(1.2, true);
         let seg = segment_bones(&ct, &plan, &SegmentOptions::default()).unwrap();
         let reference = knee_centre(&plan).unwrap();
         let voxel_ml = 1.2f64.powi(3) / 1000.0;
-        assert_eq!(seg.labels.len(), ct.voxels.len());
+        let labels = seg.labels();
+        assert_eq!(labels.len(), ct.voxels.len());
         assert!(!seg.split_at_joint);
-        let labelled = seg.labels.iter().filter(|&&l| l != 0).count();
+        let labelled = labels.iter().filter(|&&l| l != 0).count();
         assert_eq!(labelled, seg.femur.voxels + seg.tibia.voxels);
         for (s, label, d) in [
             (Structure::Femur, LABEL_FEMUR, &seg.femur),
@@ -695,8 +942,7 @@ mod tests {
             let want = c - reference;
             let err = (Vector3::from(d.centroid_mm) - want).norm();
             let truth_ml = inside.iter().filter(|&&b| b).count() as f64 * voxel_ml;
-            let hits = seg
-                .labels
+            let hits = labels
                 .iter()
                 .zip(&inside)
                 .filter(|&(&l, &b)| l == label && b)
@@ -724,8 +970,7 @@ mod tests {
         for s in [Structure::Patella, Structure::Fibula] {
             let (inside, _) = truth(&anatomy, &ct.geometry, s);
             let n = inside.iter().filter(|&&b| b).count();
-            let labelled = seg
-                .labels
+            let labelled = labels
                 .iter()
                 .zip(&inside)
                 .filter(|&(&l, &b)| l != 0 && b)
@@ -879,9 +1124,12 @@ mod tests {
         for (i, j, k) in [(0, 0, 0), (1, 0, 0), (1, 1, 0), (3, 3, 2), (4, 2, 1)] {
             m[g.linear(i, j, k)] = true;
         }
-        let c = components(&m, dims);
+        let c = components(RunVolume::from_mask(&m, dims));
         assert_eq!(c.sizes, vec![3, 1, 1]);
-        assert_eq!(c.ids[g.linear(1, 1, 0)], 1);
+        assert_eq!(c.id_at(1, 1, 0), 1);
+        assert_eq!(c.id_at(4, 2, 1), 2);
+        assert_eq!(c.id_at(3, 3, 2), 3);
+        assert_eq!(c.id_at(2, 2, 2), 0);
         // A ring with a hole in a slice is filled; an open notch is not.
         let dims = [5, 5, 1];
         let g = VolumeGeometry::axis_aligned(dims, [1.0; 3], [0.0; 3]);

@@ -474,6 +474,7 @@ mod tests {
         const LABEL_CENTROID_MM: f64 = 1.0;
         let (anatomy, plan, ct) = testkit::knee_ct(1.0, true);
         let seg = segment_bones(&ct, &plan, &SegmentOptions::default()).unwrap();
+        let labels = seg.labels();
         let opts = KeyViewOptions::default();
         let views = key_views(&ct, &plan, &opts).unwrap();
         assert_eq!(views.len(), 6 * 5);
@@ -488,7 +489,7 @@ mod tests {
             if (0..3).any(|a| r[a] < 0.0 || r[a] > d[a] as f64 - 1.0) {
                 return 0;
             }
-            seg.labels[ct
+            labels[ct
                 .geometry
                 .linear(r[0] as usize, r[1] as usize, r[2] as usize)]
         };
