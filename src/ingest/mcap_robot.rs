@@ -18,8 +18,9 @@
 //! The file is **streamed** through the `mcap` crate's sans-io [`LinearReader`], which holds
 //! at most one chunk (compressed and decompressed) at a time, never the whole file: a 50 MB
 //! file would fit in memory, but a 20-minute 500 Hz recording need not, and the streaming
-//! path is no slower because every message is read once, in file order. Messages are decoded
-//! straight out of the decompressed chunk buffer, without copies. Chunk CRCs and the data
+//! path is no slower because every message is read once, in file order. The reader yields
+//! each chunk whole; it is decompressed in one zstd call into a buffer reused from chunk to
+//! chunk, and messages are decoded straight out of it, without copies. Chunk CRCs and the data
 //! section CRC are checked when the writer recorded them.
 //!
 //! [`LinearReader`]: mcap::sans_io::LinearReader
