@@ -927,6 +927,7 @@ fn bench(dir: &std::path::Path, repeat: usize) -> anyhow::Result<()> {
     // manifest) into a fresh temporary dataset per run.
     let scratch = std::env::temp_dir().join(format!("arthrocut-bench-{}", std::process::id()));
     let mut best: Option<(f64, crate::export::build::StageTimes)> = None;
+    let mut first = None;
     for _ in 0..repeat.max(1) {
         if scratch.exists() {
             std::fs::remove_dir_all(&scratch)
@@ -935,15 +936,24 @@ fn bench(dir: &std::path::Path, repeat: usize) -> anyhow::Result<()> {
         let t = Instant::now();
         let r = crate::export::build::build_case(dir, &scratch)?;
         let wall = t.elapsed().as_secs_f64();
+        first.get_or_insert(wall);
         if best.as_ref().is_none_or(|(b, _)| wall < *b) {
             best = Some((wall, r.times));
         }
     }
     std::fs::remove_dir_all(&scratch).ok();
     if let Some((wall, s)) = best {
+        // The first build of the process also pays the first touch of the heap (page
+        // faults), as a fresh `arthrocut build` does.
         println!(
-            "{:<28} {wall:>8.3} s end to end (ingest {:.3}, align {:.3}, tokenize {:.3}, export {:.3} s)",
-            "build: one case", s.ingest_s, s.align_s, s.tokenize_s, s.export_s
+            "{:<28} {wall:>8.3} s end to end, best of {} (first {:.3} s; ingest {:.3}, align {:.3}, tokenize {:.3}, export {:.3} s)",
+            "build: one case",
+            repeat.max(1),
+            first.unwrap_or(wall),
+            s.ingest_s,
+            s.align_s,
+            s.tokenize_s,
+            s.export_s
         );
     }
     Ok(())

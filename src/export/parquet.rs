@@ -95,7 +95,7 @@ impl Default for ParquetOptions {
 
 impl ParquetOptions {
     /// The writer properties, or [`Error::Config`] for an unusable option.
-    fn properties(&self, meta: &ShardMeta) -> Result<WriterProperties> {
+    fn properties(&self, meta: &ShardMeta, schema: &SchemaRef) -> Result<WriterProperties> {
         let level = ZstdLevel::try_new(self.zstd_level)
             .map_err(|e| Error::Config(format!("parquet zstd level {}: {e}", self.zstd_level)))?;
         if self.rows_per_group == 0 {
@@ -113,12 +113,22 @@ impl ParquetOptions {
             .into_iter()
             .map(|(k, v)| KeyValue::new(k, v))
             .collect();
-        Ok(WriterProperties::builder()
+        let mut builder = WriterProperties::builder()
             .set_compression(Compression::ZSTD(level))
             .set_max_row_group_row_count(Some(self.rows_per_group))
             .set_max_row_group_bytes(self.max_group_bytes)
-            .set_key_value_metadata(Some(kv))
-            .build())
+            .set_key_value_metadata(Some(kv));
+        // Measured values rarely repeat: a dictionary attempt on a numeric column hashes every
+        // value only to fall back to plain encoding. Text and flags keep their dictionaries.
+        for f in schema.fields() {
+            if f.data_type().is_numeric() {
+                builder = builder.set_column_dictionary_enabled(
+                    parquet::schema::types::ColumnPath::from(f.name().as_str()),
+                    false,
+                );
+            }
+        }
+        Ok(builder.build())
     }
 }
 
@@ -169,7 +179,7 @@ pub fn write_shard<I>(
 where
     I: IntoIterator<Item = Result<RecordBatch>>,
 {
-    let props = opts.properties(meta)?;
+    let props = opts.properties(meta, schema)?;
     let name = path
         .file_name()
         .ok_or_else(|| Error::invalid(path, "a shard path must end in a file name"))?;
