@@ -272,6 +272,13 @@ fn read_header(path: &Path) -> Result<Option<Vec<SliceHeader>>> {
         })?,
         tags::COLUMNS,
     )?;
+    if rows == 0 || columns == 0 {
+        return Err(Error::AtRecord {
+            path: path.into(),
+            record: tag_name(if rows == 0 { tags::ROWS } else { tags::COLUMNS }),
+            message: format!("an image of {rows} rows × {columns} columns holds no pixel"),
+        });
+    }
     let samples_per_pixel = match elem(o, tags::SAMPLES_PER_PIXEL) {
         Some(e) => int(e, tags::SAMPLES_PER_PIXEL)? as u16,
         None => 1,
@@ -807,7 +814,10 @@ impl<'a> NativePixels<'a> {
         }
         let o: &InMemDicomObject = obj;
         let uint = |tag: Tag| elem(o, tag).and_then(|e| e.to_int::<u32>().ok());
-        let one_frame = uint(tags::NUMBER_OF_FRAMES).is_none_or(|n| n <= 1);
+        let one_frame = match elem(o, tags::NUMBER_OF_FRAMES) {
+            None => true,
+            Some(_) => uint(tags::NUMBER_OF_FRAMES) == Some(1),
+        };
         let plain = [
             tags::PER_FRAME_FUNCTIONAL_GROUPS_SEQUENCE,
             tags::SHARED_FUNCTIONAL_GROUPS_SEQUENCE,
@@ -821,7 +831,7 @@ impl<'a> NativePixels<'a> {
         if !(one_frame
             && plain
             && monochrome
-            && uint(tags::SAMPLES_PER_PIXEL).is_none_or(|n| n == 1)
+            && uint(tags::SAMPLES_PER_PIXEL) == Some(1)
             && uint(tags::BITS_ALLOCATED)? == 16
             && (1..=16).contains(&bits_stored))
         {
@@ -832,20 +842,31 @@ impl<'a> NativePixels<'a> {
             1 => true,
             _ => return None,
         };
-        let float = |tag: Tag, default: f64| match elem(o, tag) {
-            None => Some(default),
-            Some(e) => e.to_float64().ok().filter(|v| v.is_finite()),
+        // Both rescale values or neither (the general decoder refuses one without the other).
+        let float = |tag: Tag| elem(o, tag).map(|e| e.to_float64().ok().filter(|v| v.is_finite()));
+        let (slope, intercept) = match (float(tags::RESCALE_SLOPE), float(tags::RESCALE_INTERCEPT))
+        {
+            (None, None) => (1.0, 0.0),
+            (Some(s), Some(i)) => (s?, i?),
+            _ => return None,
         };
-        let (slope, intercept) = (
-            float(tags::RESCALE_SLOPE, 1.0)?,
-            float(tags::RESCALE_INTERCEPT, 0.0)?,
-        );
         let samples = match elem(o, tags::PIXEL_DATA)?.value().primitive()? {
             P::U8(b) => NativeSamples::LittleEndianBytes(b),
             P::U16(w) => NativeSamples::Words(w),
             P::I16(w) => NativeSamples::SignedWords(w),
             _ => return None,
         };
+        // Exactly one frame of this file's Rows × Columns (anything else, e.g. trailing bytes,
+        // is the general decoder's to judge).
+        let count = match samples {
+            NativeSamples::LittleEndianBytes(b) => b.len() / 2 + b.len() % 2,
+            NativeSamples::Words(w) => w.len(),
+            NativeSamples::SignedWords(w) => w.len(),
+        };
+        let pixels = u64::from(uint(tags::ROWS)?) * u64::from(uint(tags::COLUMNS)?);
+        if count as u64 != pixels {
+            return None;
+        }
         Some(NativePixels {
             samples,
             bits_stored,

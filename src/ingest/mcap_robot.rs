@@ -995,7 +995,10 @@ impl<'a> Cdr<'a> {
         count: usize,
         mut put: impl FnMut(usize, f64),
     ) -> std::result::Result<(), String> {
-        let bytes = self.take_aligned(count * 8, 8)?;
+        if count == 0 {
+            return Ok(()); // an empty run is not aligned (XCDR1 pads only before data)
+        }
+        let bytes = self.take_aligned(count.saturating_mul(8), 8)?;
         for (k, c) in bytes.chunks_exact(8).enumerate() {
             let a: [u8; 8] = c.try_into().unwrap_or_default();
             put(
@@ -1511,7 +1514,13 @@ mod tests {
         let body = at + 9;
         for (offset, why) in [(24, "CRC"), (16, "header says")] {
             let mut b = bytes.clone();
-            b[body + offset] ^= 0x40;
+            if offset == 16 {
+                // One byte more than the chunk holds.
+                let size = u64::from_le_bytes(b[body + 16..body + 24].try_into().unwrap());
+                b[body + 16..body + 24].copy_from_slice(&(size + 1).to_le_bytes());
+            } else {
+                b[body + offset] ^= 0x40;
+            }
             std::fs::write(&p, &b).unwrap();
             let e = McapRobotReader::new(topics())
                 .read(&p)

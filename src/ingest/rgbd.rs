@@ -607,10 +607,18 @@ impl DepthBuffers {
         use std::io::Read;
         let path = &frame.depth;
         let bad = |m: String| Error::at_record(path, frame_record(frame), m);
+        // A 16-bit PNG of the largest decodable size, stored uncompressed, is about
+        // 2 bytes per pixel; twice that bounds what is read before the header is checked.
+        const MAX_FILE_BYTES: u64 = 4 * MAX_DECODE_PIXELS;
         self.file.clear();
-        File::open(path)
-            .and_then(|mut f| f.read_to_end(&mut self.file))
-            .at(path)?;
+        let mut f = File::open(path).at(path)?;
+        let len = f.metadata().at(path)?.len();
+        if len > MAX_FILE_BYTES {
+            return Err(bad(format!(
+                "{len} bytes: larger than a {MAX_DECODE_PIXELS}-pixel depth PNG can be"
+            )));
+        }
+        f.read_to_end(&mut self.file).at(path)?;
         let mut dec = png::Decoder::new(std::io::Cursor::new(&self.file[..]));
         dec.set_transformations(png::Transformations::IDENTITY);
         let mut reader = dec

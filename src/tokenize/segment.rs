@@ -552,10 +552,11 @@ pub fn segment_bones(ct: &Volume, plan: &Plan, opts: &SegmentOptions) -> Result<
             ct.voxels.len()
         )));
     }
-    if n > opts.max_voxels {
+    // Runs address voxels with u32 rows and columns.
+    let limit = opts.max_voxels.min(u32::MAX as usize);
+    if n > limit {
         return Err(Error::Config(format!(
-            "CT has {n} voxels, above the segmentation limit of {}",
-            opts.max_voxels
+            "CT has {n} voxels, above the segmentation limit of {limit}"
         )));
     }
     if !opts.threshold_hu.is_finite() {
