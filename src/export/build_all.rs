@@ -163,9 +163,11 @@ pub fn options_fingerprint(options: &BuildOptions) -> String {
 }
 
 /// BLAKE3 (hex) over the case folder's files — relative path, size and content, sorted by
-/// path, `ground_truth/` left out (it is not an input) — then the token registry hash and
+/// path, `ground_truth/` left out (it is not an input), and so is `dataset` when it lies
+/// inside the case folder (outputs are not inputs) — then the token registry hash and
 /// [`options_fingerprint`]. Files are hashed in parallel.
-pub fn input_hash(case_dir: &Path, options: &BuildOptions) -> Result<String> {
+pub fn input_hash(case_dir: &Path, options: &BuildOptions, dataset: &Path) -> Result<String> {
+    let outputs = std::path::absolute(dataset).ok();
     let mut files = Vec::new();
     let mut dirs = vec![case_dir.to_path_buf()];
     while let Some(d) = dirs.pop() {
@@ -177,7 +179,8 @@ pub fn input_hash(case_dir: &Path, options: &BuildOptions) -> Result<String> {
                 .to_string_lossy()
                 .replace('\\', "/");
             if p.is_dir() {
-                if rel != "ground_truth" {
+                let is_outputs = outputs.is_some() && std::path::absolute(&p).ok() == outputs;
+                if rel != "ground_truth" && !is_outputs {
                     dirs.push(p);
                 }
             } else {
@@ -296,7 +299,7 @@ pub fn build_or_skip(
     let (hash, report, inputs_s) = match recorded {
         Some(recorded) => {
             stage("hashing inputs");
-            let hash = input_hash(case_dir, options)?;
+            let hash = input_hash(case_dir, options, dataset)?;
             if hash == recorded {
                 return Ok((
                     CaseBuild::UpToDate { case_id: id },
@@ -310,7 +313,7 @@ pub fn build_or_skip(
         None => {
             stage("building");
             let (hash, report) = rayon::join(
-                || input_hash(case_dir, options),
+                || input_hash(case_dir, options, dataset),
                 || build_case_with(case_dir, dataset, options),
             );
             let report = report?;
@@ -530,6 +533,22 @@ pub fn process_cpu_seconds() -> Option<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn outputs_inside_the_case_folder_are_not_inputs() {
+        let case = tempfile::tempdir().unwrap();
+        std::fs::write(case.path().join("case.toml"), "x").unwrap();
+        std::fs::create_dir(case.path().join("ground_truth")).unwrap();
+        std::fs::write(case.path().join("ground_truth/truth.json"), "{}").unwrap();
+        let dataset = case.path().join("dataset");
+        let opts = BuildOptions::default();
+        let before = input_hash(case.path(), &opts, &dataset).unwrap();
+        std::fs::create_dir_all(dataset.join("shards")).unwrap();
+        std::fs::write(dataset.join("shards/a.parquet"), "out").unwrap();
+        assert_eq!(input_hash(case.path(), &opts, &dataset).unwrap(), before);
+        std::fs::write(case.path().join("plan.json"), "{}").unwrap();
+        assert_ne!(input_hash(case.path(), &opts, &dataset).unwrap(), before);
+    }
 
     #[test]
     fn shards_parse_and_split_a_list() {
