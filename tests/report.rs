@@ -111,17 +111,7 @@ fn a_long_occlusion_during_a_cut_is_flagged_on_exactly_its_steps_and_shown_in_th
     let dir = tempdir();
     let case = dir.path().join("case");
     let ds = dir.path().join("ds");
-    let r = arthrocut(&[
-        "synth",
-        "--out",
-        case.to_str().unwrap(),
-        "--profile",
-        "tiny",
-        "--seed",
-        &FIXTURE_SEED.to_string(),
-        "--bad-occlusion",
-    ]);
-    assert!(r.ok, "synth: {}", r.stderr);
+    synth_tiny(&case, &["--bad-occlusion"]);
     let r = arthrocut(&[
         "build",
         case.to_str().unwrap(),

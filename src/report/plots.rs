@@ -170,7 +170,13 @@ pub fn timeline(c: &CaseData) -> String {
             }
         }
         let t_of = |k: usize| sec(tl.t_ns[k]);
-        for v in &tl.valid {
+        // One coverage row per pose stream, then RGB-D: green where valid, gaps in red.
+        let coverage = tl
+            .valid
+            .iter()
+            .map(|v| (v, RED_.filled()))
+            .chain(std::iter::once((&tl.rgbd, RED_.mix(0.7).filled())));
+        for (valid, gap) in coverage {
             ch.draw_series(std::iter::once(bar(
                 row,
                 0.0,
@@ -178,24 +184,12 @@ pub fn timeline(c: &CaseData) -> String {
                 GREEN_.mix(0.35).filled(),
             )))?;
             ch.draw_series(
-                runs(v.iter().map(|b| !b))
+                runs(valid.iter().map(|b| !b))
                     .into_iter()
-                    .map(|(a, b)| bar(row, t_of(a), t_of(b) + step_s, RED_.filled())),
+                    .map(|(a, b)| bar(row, t_of(a), t_of(b) + step_s, gap)),
             )?;
             row += 1;
         }
-        ch.draw_series(std::iter::once(bar(
-            row,
-            0.0,
-            dur,
-            GREEN_.mix(0.35).filled(),
-        )))?;
-        ch.draw_series(
-            runs(tl.rgbd.iter().map(|b| !b))
-                .into_iter()
-                .map(|(a, b)| bar(row, t_of(a), t_of(b) + step_s, RED_.mix(0.7).filled())),
-        )?;
-        row += 1;
         // Phases: one bar per run of the same plane.
         let mut k = 0;
         let mut colour = 0;

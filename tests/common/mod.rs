@@ -48,24 +48,30 @@ pub fn tempdir() -> tempfile::TempDir {
         .expect("temp dir")
 }
 
+/// Generates the tiny case of the fixture seed into `out`, with extra `synth` flags.
+pub fn synth_tiny(out: &Path, extra: &[&str]) {
+    let seed = FIXTURE_SEED.to_string();
+    let mut args = vec![
+        "synth",
+        "--out",
+        out.to_str().unwrap(),
+        "--profile",
+        "tiny",
+        "--seed",
+        &seed,
+    ];
+    args.extend_from_slice(extra);
+    let r = arthrocut(&args);
+    assert!(r.ok, "synth failed: {}", r.stderr);
+}
+
 /// A noise-free tiny case generated once per test binary.
 pub fn noise_free_case() -> &'static Path {
     static CASE: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
     let (_, p) = CASE.get_or_init(|| {
         let dir = tempdir();
         let case = dir.path().join("case");
-        let seed = FIXTURE_SEED.to_string();
-        let r = arthrocut(&[
-            "synth",
-            "--out",
-            case.to_str().unwrap(),
-            "--profile",
-            "tiny",
-            "--seed",
-            &seed,
-            "--noise-free",
-        ]);
-        assert!(r.ok, "synth failed: {}", r.stderr);
+        synth_tiny(&case, &["--noise-free"]);
         (dir, case)
     });
     p
