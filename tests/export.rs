@@ -723,27 +723,3 @@ fn a_bad_case_among_good_ones_is_reported_and_the_good_ones_are_built() {
         h.stdout
     );
 }
-
-/// `cargo test --test export -- --ignored --nocapture bench_build_all`: wall time and CPU
-/// use of `build-all --jobs 2` over four small cases (set ARTHROCUT_BENCH_PROFILE=tiny for a
-/// quick run).
-#[test]
-#[ignore]
-fn bench_build_all_two_jobs() {
-    let profile = std::env::var("ARTHROCUT_BENCH_PROFILE").unwrap_or_else(|_| "small".into());
-    let dir = tempdir();
-    let root = dir.path().join("cases");
-    std::fs::create_dir_all(&root).unwrap();
-    for seed in ["21", "22", "23", "24"] {
-        synth_case(&root, &format!("case-{seed}"), &profile, seed, false);
-    }
-    for jobs in ["1", "2"] {
-        let ds = dir.path().join(format!("ds-{jobs}"));
-        let r = build_all(&root, &ds, &["--jobs", jobs]);
-        assert!(r.ok, "{}", r.stderr);
-        eprintln!(
-            "build-all --jobs {jobs} over 4 {profile} cases:\n{}",
-            r.stdout
-        );
-    }
-}
