@@ -7,6 +7,6 @@ cd "$(dirname "$0")/.."
 if [ ! -x .venv/bin/python ]; then
   python3 -m venv .venv
 fi
-.venv/bin/python -m pip install --quiet --disable-pip-version-check -r tests/python/requirements.txt
+.venv/bin/python -m pip install --quiet --no-cache-dir --disable-pip-version-check -r tests/python/requirements.txt
 export ARTHROCUT_PYTHON="$PWD/.venv/bin/python"
 cargo test --locked
