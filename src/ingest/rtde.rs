@@ -469,7 +469,7 @@ enum Op {
 }
 
 /// One step of the fast row path: like [`Op`], but runs of floats stored at consecutive
-/// scratch slots are one step, and the line's last cell is a separate step.
+/// scratch slots are one step.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum FastOp {
     Time,
@@ -479,27 +479,23 @@ enum FastOp {
     Skip(u32),
 }
 
-/// [`Op`]s as [`FastOp`]s for all cells but the last, and the last cell's step.
-fn fast_ops(ops: &[Op]) -> (Vec<FastOp>, FastOp) {
-    let mut cells: Vec<FastOp> = Vec::new();
-    for &op in ops {
-        match op {
-            Op::Time => cells.push(FastOp::Time),
-            Op::Do => cells.push(FastOp::Do),
-            Op::Val(k) => cells.push(FastOp::Vals(k, 1)),
-            Op::Skip(n) => cells.extend((0..n).map(|_| FastOp::Skip(1))),
-        }
-    }
-    let last = cells.pop().unwrap_or(FastOp::Skip(1));
+/// [`Op`]s as [`FastOp`]s.
+fn fast_ops(ops: &[Op]) -> Vec<FastOp> {
     let mut out: Vec<FastOp> = Vec::new();
-    for c in cells {
+    for &op in ops {
+        let c = match op {
+            Op::Time => FastOp::Time,
+            Op::Do => FastOp::Do,
+            Op::Val(k) => FastOp::Vals(k, 1),
+            Op::Skip(n) => FastOp::Skip(n),
+        };
         match (out.last_mut(), c) {
             (Some(FastOp::Vals(k, n)), FastOp::Vals(k2, 1)) if *k + *n == k2 => *n += 1,
-            (Some(FastOp::Skip(n)), FastOp::Skip(1)) => *n += 1,
+            (Some(FastOp::Skip(n)), FastOp::Skip(m)) => *n += m,
             (_, c) => out.push(c),
         }
     }
-    (out, last)
+    out
 }
 
 #[derive(Debug, Clone)]
@@ -522,9 +518,8 @@ struct Plan {
     /// First scratch index of the TCP cells, and header names of the TCP group for messages.
     tcp_at: usize,
     tcp_names: String,
-    /// The fast path's steps: all cells but the last, and the last.
+    /// The fast path's steps, one per cell or run of cells.
     fast: Vec<FastOp>,
-    fast_last: FastOp,
 }
 
 fn header_cells(header: &[u8], delim: u8) -> Vec<String> {
@@ -685,10 +680,9 @@ impl Plan {
                 format!("`{first}`..`{last}` ({:?})", t.layout)
             })
             .unwrap_or_default();
-        let (fast, fast_last) = fast_ops(&ops);
+        let fast = fast_ops(&ops);
         Ok(Plan {
             fast,
-            fast_last,
             delim,
             ops,
             op_col,
@@ -743,6 +737,8 @@ struct Part {
 struct RowParser<'p> {
     plan: &'p Plan,
     scratch: Vec<f64>,
+    /// The fast path's cell starts of the current line ([`cell_starts`]).
+    starts: Vec<u32>,
     part: Part,
     prev_t: Option<i64>,
     prev_line: u64,
@@ -766,6 +762,7 @@ fn parse_range(
     let mut rp = RowParser {
         plan,
         scratch: vec![0.0; plan.width],
+        starts: vec![0; plan.columns + STARTS_SLACK],
         part: Part::default(),
         prev_t: None,
         prev_line: 0,
@@ -1047,13 +1044,9 @@ fn float_cell(b: &[u8], i: usize) -> Option<(f64, usize, u8)> {
     }
     let end = fs + n;
     let term = win[end & 31];
-    let m = if p + n <= 8 {
-        // One conversion: the integer digits, then the fraction's, at the top of a word.
-        let c = (w & ((1u64 << (8 * p)) - 1)) | (f << (8 * p));
-        eight_digits(c << (8 * (8 - p - n)))
-    } else {
-        low_digits(w, p) * POW10_U64[n] + low_digits(f, n)
-    };
+    // Two conversions, whatever the split: a branch on the digit count would be mispredicted
+    // wherever a column's values straddle a power of ten.
+    let m = low_digits(w, p) * POW10_U64[n] + low_digits(f, n);
     let v = (m as i64) as f64 / POW10[n];
     Some((v.copysign(sign), i + end, term))
 }
@@ -1094,45 +1087,75 @@ fn uint_cell(b: &[u8], i: usize) -> Option<(u32, usize, u8)> {
     Some((low_digits(w, n) as u32, i + n, (w >> (8 * n)) as u8))
 }
 
-/// End of the cell starting at `b[i]` of a line of `len` bytes: the first delimiter (`splat`
-/// = the delimiter in every byte) or `len`. Branch-free when a delimiter (of this line or the
-/// next) is within 16 bytes.
+/// Room after the header's cell count in [`RowParser::starts`]: [`cell_starts`] writes up
+/// to 72 entries past the last it has checked against the limit.
+const STARTS_SLACK: usize = 72;
+
+/// Bit `i` set where byte `i` of `block` is the delimiter (`splat`: it in every lane): a
+/// 16-byte compare and movemask per quarter (SSE2 on x86-64, NEON on aarch64, scalar
+/// elsewhere, through `wide`).
 #[inline(always)]
-fn skip_cell(b: &[u8], i: usize, len: usize, splat: u64, d: u8) -> Option<usize> {
-    if let Some(
-        &[
-            a0,
-            a1,
-            a2,
-            a3,
-            a4,
-            a5,
-            a6,
-            a7,
-            c0,
-            c1,
-            c2,
-            c3,
-            c4,
-            c5,
-            c6,
-            c7,
-            ..,
-        ],
-    ) = b.get(i..)
-    {
-        let x0 = u64::from_le_bytes([a0, a1, a2, a3, a4, a5, a6, a7]) ^ splat;
-        let x1 = u64::from_le_bytes([c0, c1, c2, c3, c4, c5, c6, c7]) ^ splat;
-        // The lowest flagged byte is exact (borrows only run upwards from a zero byte).
-        let m0 = x0.wrapping_sub(ONES) & !x0 & HIGHS;
-        let m1 = x1.wrapping_sub(ONES) & !x1 & HIGHS;
-        let m = ((m1 as u128) << 64) | m0 as u128;
-        if m != 0 {
-            return Some((i + (m.trailing_zeros() / 8) as usize).min(len));
-        }
+fn delimiter_mask(block: &[u8; 64], splat: wide::u8x16) -> u64 {
+    let (lanes, _) = block.as_chunks::<16>();
+    let mut m = 0u64;
+    for (k, lane) in lanes.iter().enumerate() {
+        m |= u64::from(wide::u8x16::new(*lane).simd_eq(splat).to_bitmask()) << (16 * k);
     }
+    m
+}
+
+/// The cell starts of the line `b[..len]` into `starts`: `starts[0] = 0`, `starts[c]` one
+/// past the c-th delimiter. Returns the cell count, or `None` when it is over
+/// `starts.len() - STARTS_SLACK` (not the header's shape: the caller takes the slow path).
+#[inline(always)]
+fn cell_starts(b: &[u8], len: usize, d: u8, starts: &mut [u32]) -> Option<usize> {
+    let limit = starts.len().checked_sub(STARTS_SLACK)?;
     let line = b.get(..len)?;
-    Some(find_byte(line, i, d).map_or(len, |e| i + e))
+    let splat = wide::u8x16::splat(d);
+    *starts.first_mut()? = 0;
+    let mut n = 1usize;
+    let mut base = 0usize;
+    while base < len {
+        let m = match b.get(base..base + 64) {
+            Some(block) => {
+                let block: &[u8; 64] = block.try_into().ok()?;
+                let m = delimiter_mask(block, splat);
+                if len - base < 64 {
+                    m & ((1u64 << (len - base)) - 1)
+                } else {
+                    m
+                }
+            }
+            None => {
+                // The buffer ends within 64 bytes: a padded copy (the pad is masked off).
+                let mut block = [0u8; 64];
+                let rest = &line[base..];
+                block[..rest.len()].copy_from_slice(rest);
+                delimiter_mask(&block, splat) & ((1u64 << rest.len()) - 1)
+            }
+        };
+        let count = m.count_ones() as usize;
+        // Eight positions unconditionally (a row's cells are rarely shorter than 8 bytes),
+        // then any others: no branch per delimiter.
+        let mut bits = m;
+        let first = (base + 1) as u32;
+        for slot in starts.get_mut(n..n + 8)? {
+            *slot = first + bits.trailing_zeros();
+            bits &= bits.wrapping_sub(1);
+        }
+        if count > 8 {
+            for slot in starts.get_mut(n + 8..n + count)? {
+                *slot = first + bits.trailing_zeros();
+                bits &= bits.wrapping_sub(1);
+            }
+        }
+        n += count;
+        if n > limit {
+            return None;
+        }
+        base += 64;
+    }
+    Some(n)
 }
 
 /// Appends a row's cells to a column: a fixed-size copy for the common widths.
@@ -1325,75 +1348,58 @@ impl RowParser<'_> {
     /// never belong to a cell): every cell must have a fast shape and the cell count must be
     /// the header's. Fills `scratch` and returns the timestamp and digital outputs; `None`
     /// leaves the line to [`Self::row`] (nothing is appended here).
+    ///
+    /// The cell boundaries come first, from the line's delimiter bitmask; each number is then
+    /// parsed from a known start and must end exactly at its cell's end. No cell waits for the
+    /// one before it to be parsed, so the CPU overlaps them, and skipped cells cost nothing.
     #[inline(always)]
     fn fast_row(&mut self, b: &[u8], len: usize) -> Option<(i64, u32)> {
         let plan = self.plan;
-        let d = plan.delim;
-        let splat = ONES.wrapping_mul(d as u64);
-        let mut pos = 0usize;
+        let cells = cell_starts(b, len, plan.delim, &mut self.starts)?;
+        if cells != plan.columns {
+            return None;
+        }
+        // starts[c + 1] - 1 is the end of cell c: its delimiter, or the line end.
+        *self.starts.get_mut(cells)? = len as u32 + 1;
+        let starts = self.starts.get(..=cells)?;
         let mut t = 0i64;
         let mut dout = 0u32;
-        // Every cell but the last must end at a delimiter inside the line.
+        let mut c = 0usize;
         for &op in &plan.fast {
             match op {
                 FastOp::Vals(k, n) => {
                     let k = k as usize;
-                    for slot in self.scratch.get_mut(k..k + n as usize)? {
-                        let (v, e, term) = float_cell(b, pos)?;
-                        if e >= len || term != d {
+                    let slots = self.scratch.get_mut(k..k + n as usize)?;
+                    let bounds = starts.get(c..=c + n as usize)?;
+                    for (slot, w) in slots.iter_mut().zip(bounds.windows(2)) {
+                        let (v, e, _) = float_cell(b, w[0] as usize)?;
+                        if e + 1 != w[1] as usize {
                             return None;
                         }
                         *slot = v;
-                        pos = e + 1;
                     }
+                    c += n as usize;
                 }
-                FastOp::Skip(n) => {
-                    for _ in 0..n {
-                        let e = skip_cell(b, pos, len, splat, d)?;
-                        if e >= len {
-                            return None;
-                        }
-                        pos = e + 1;
-                    }
-                }
+                FastOp::Skip(n) => c += n as usize,
                 FastOp::Time => {
-                    let (v, e, term) = time_cell(b, pos, plan.time_digits)?;
-                    if e >= len || term != d {
+                    let (v, e, _) = time_cell(b, *starts.get(c)? as usize, plan.time_digits)?;
+                    if e + 1 != *starts.get(c + 1)? as usize {
                         return None;
                     }
                     t = v;
-                    pos = e + 1;
+                    c += 1;
                 }
                 FastOp::Do => {
-                    let (v, e, term) = uint_cell(b, pos)?;
-                    if e >= len || term != d {
+                    let (v, e, _) = uint_cell(b, *starts.get(c)? as usize)?;
+                    if e + 1 != *starts.get(c + 1)? as usize {
                         return None;
                     }
                     dout = v;
-                    pos = e + 1;
+                    c += 1;
                 }
             }
         }
-        // The last cell must end at the line end.
-        let e = match plan.fast_last {
-            FastOp::Vals(k, _) => {
-                let (v, e, _) = float_cell(b, pos)?;
-                *self.scratch.get_mut(k as usize)? = v;
-                e
-            }
-            FastOp::Skip(_) => skip_cell(b, pos, len, splat, d)?,
-            FastOp::Time => {
-                let (v, e, _) = time_cell(b, pos, plan.time_digits)?;
-                t = v;
-                e
-            }
-            FastOp::Do => {
-                let (v, e, _) = uint_cell(b, pos)?;
-                dout = v;
-                e
-            }
-        };
-        (e == len).then_some((t, dout))
+        Some((t, dout))
     }
 
     /// Parses one line (without its `\n`). `unterminated`: the last line of the file, with no
@@ -2107,6 +2113,48 @@ mod tests {
                 for d in [b',', b' ', b'.'] {
                     let want = s[i..].iter().position(|&b| b == d);
                     assert_eq!(find_byte(&s, i, d), want);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn cell_starts_match_a_scan() {
+        // Lines of 0..300 bytes with sparse to dense delimiters, parsed with and without
+        // bytes after the line (the padded last block), against a byte-by-byte scan.
+        let mut rng = 0x2545_F491_4F6C_DD1Du64;
+        for round in 0..4000 {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            let len = (rng % 300) as usize;
+            let density = 1 + (rng >> 20) % 12;
+            let d = [b' ', b',', b'\t', 0u8][round % 4];
+            let mut b: Vec<u8> = (0..len + 80)
+                .map(|k| {
+                    let r = rng.rotate_left(k as u32 % 64).wrapping_mul(k as u64 + 1);
+                    if r.is_multiple_of(density) {
+                        d
+                    } else {
+                        b'0' + (r >> 7) as u8 % 10
+                    }
+                })
+                .collect();
+            let want: Vec<u32> = std::iter::once(0)
+                .chain((0..len).filter(|&i| b[i] == d).map(|i| i as u32 + 1))
+                .collect();
+            let columns = want.len();
+            for tail in [true, false] {
+                if !tail {
+                    b.truncate(len);
+                }
+                let mut starts = vec![u32::MAX; columns + STARTS_SLACK];
+                assert_eq!(cell_starts(&b, len, d, &mut starts), Some(columns));
+                assert_eq!(&starts[..columns], &want[..]);
+                if columns > 1 {
+                    // One cell more than the limit allows: refused, never out of bounds.
+                    let mut short = vec![0u32; columns - 1 + STARTS_SLACK];
+                    assert_eq!(cell_starts(&b, len, d, &mut short), None);
                 }
             }
         }
