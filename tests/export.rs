@@ -507,6 +507,57 @@ fn build_all_with_two_jobs_gives_the_bytes_of_building_each_case_alone() {
     assert_same_tree(&all, &seq);
 }
 
+#[test]
+fn build_all_merges_the_dataset_statistics_once_and_a_rerun_completes_them() {
+    let root = three_cases();
+    let dir = tempdir();
+    let ds = dir.path().join("ds");
+    assert!(build_all(root, &ds, &["--jobs", "2"]).ok);
+    let done = std::fs::read(ds.join("manifest.json")).unwrap();
+    let m = manifest(&ds);
+    // Every case's samples are counted: the merged count is the sum of the case records'.
+    let (family, fields) = m["stats"]
+        .as_object()
+        .unwrap()
+        .iter()
+        .next()
+        .expect("statistics");
+    let (field, stats) = fields
+        .as_object()
+        .unwrap()
+        .iter()
+        .next()
+        .expect("a numeric field");
+    let per_case: u64 = m["cases"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|rel| {
+            let rec: serde_json::Value = serde_json::from_str(
+                &std::fs::read_to_string(ds.join(rel.as_str().unwrap())).unwrap(),
+            )
+            .unwrap();
+            rec["stats"][family][field]["stats"]["count"]
+                .as_u64()
+                .unwrap_or(0)
+        })
+        .sum();
+    assert_eq!(stats["count"].as_u64(), Some(per_case), "{family}.{field}");
+    // A batch stopped after its last case commit but before the merge leaves `stats` empty;
+    // a rerun that skips every case merges them again, to the same bytes.
+    let mut cut = m.clone();
+    cut["stats"] = serde_json::json!({});
+    std::fs::write(
+        ds.join("manifest.json"),
+        serde_json::to_string_pretty(&cut).unwrap() + "\n",
+    )
+    .unwrap();
+    let again = build_all(root, &ds, &["--json"]);
+    assert!(again.ok, "{}", again.stderr);
+    assert!(statuses(&again.stdout).iter().all(|(_, s)| s == "skipped"));
+    assert!(std::fs::read(ds.join("manifest.json")).unwrap() == done);
+}
+
 /// The case folders directly under `root`, sorted.
 fn tree_dirs(root: &Path) -> Vec<std::path::PathBuf> {
     let mut v: Vec<_> = std::fs::read_dir(root)

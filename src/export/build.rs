@@ -427,6 +427,11 @@ pub struct BuildOptions {
     pub tokens: super::samples::TokenCounter,
     /// QA thresholds of the curation rules.
     pub curation: super::curation::CurationConfig,
+    /// Merge the dataset-wide statistics (`manifest.stats`) at this case's commit (`build`),
+    /// or leave them to the caller, who merges once after a batch (`build-all`: merging after
+    /// every case re-reads and re-merges every case, O(cases²)). A commit that does not merge
+    /// clears them, so the manifest never holds statistics that leave out one of its cases.
+    pub merge_stats: bool,
 }
 
 impl Default for BuildOptions {
@@ -439,6 +444,7 @@ impl Default for BuildOptions {
             exclude_failing: false,
             tokens: Default::default(),
             curation: Default::default(),
+            merge_stats: true,
         }
     }
 }
@@ -838,6 +844,19 @@ fn update_manifest(
             manifest.files.push(FileEntry::of(dataset, rel, "")?);
         }
         manifest.files.sort_by(|a, b| a.path.cmp(&b.path));
+        manifest.stats = if options.merge_stats {
+            dataset_stats(dataset, manifest)?
+        } else {
+            BTreeMap::new()
+        };
+        Ok(())
+    })
+}
+
+/// Merges the dataset-wide statistics of every case in `DATASET/manifest.json` into it,
+/// under the manifest lock: what a batch built with `merge_stats: false` runs once at its end.
+pub fn merge_dataset_stats(dataset: &Path) -> Result<()> {
+    with_manifest_locked(dataset, |manifest| {
         manifest.stats = dataset_stats(dataset, manifest)?;
         Ok(())
     })

@@ -393,7 +393,8 @@ pub struct BuildAllReport {
 
 /// Builds `cases` into `dataset`, `options.jobs` at a time, telling `on_event` as cases start
 /// and finish. A case that fails (or panics) is reported in its outcome and the others go on;
-/// `Err` only when the thread pool cannot start.
+/// then the dataset-wide statistics are merged once. `Err` only when the thread pool cannot
+/// start or those statistics cannot be merged (an unreadable case record).
 pub fn build_all(
     cases: &[PathBuf],
     dataset: &Path,
@@ -433,6 +434,9 @@ pub fn build_all(
 
     // `jobs` workers take the next case; each case runs inside the pool, so at most `jobs`
     // cases are in flight and their inner rayon work shares the pool's threads.
+    let mut case_options = options.clone();
+    case_options.build.merge_stats = false;
+    let options = &case_options;
     let next = AtomicUsize::new(0);
     let slots: Vec<std::sync::Mutex<Option<CaseOutcome>>> =
         cases.iter().map(|_| std::sync::Mutex::new(None)).collect();
@@ -470,6 +474,11 @@ pub fn build_all(
         })
         .collect();
     let count = |st: Status| outcomes.iter().filter(|o| o.status == st).count();
+    // The dataset-wide statistics, once for the batch (each case's commit cleared them);
+    // also after a batch of skipped cases, which completes an interrupted one.
+    if dataset.join("manifest.json").exists() {
+        super::build::merge_dataset_stats(dataset)?;
+    }
     Ok(BuildAllReport {
         dataset: dataset.to_path_buf(),
         jobs: options.jobs,
