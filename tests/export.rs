@@ -552,10 +552,19 @@ fn build_all_merges_the_dataset_statistics_once_and_a_rerun_completes_them() {
         serde_json::to_string_pretty(&cut).unwrap() + "\n",
     )
     .unwrap();
+    let v = validate(&ds);
+    assert!(!v.ok, "validate takes empty statistics: {}", v.stdout);
+    assert!(
+        (v.stdout.clone() + &v.stderr).contains("`stats` is empty"),
+        "{}{}",
+        v.stdout,
+        v.stderr
+    );
     let again = build_all(root, &ds, &["--json"]);
     assert!(again.ok, "{}", again.stderr);
     assert!(statuses(&again.stdout).iter().all(|(_, s)| s == "skipped"));
     assert!(std::fs::read(ds.join("manifest.json")).unwrap() == done);
+    assert!(validate(&ds).ok);
 }
 
 /// The case folders directly under `root`, sorted.

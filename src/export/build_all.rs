@@ -150,7 +150,7 @@ pub fn options_fingerprint(options: &BuildOptions) -> String {
         .map(|s| (s.family, s.version))
         .collect();
     format!(
-        "arthrocut {}; dataset {}; schemas {schemas:?}; preop {:?}; align {:?}; tokenize {:?}; parquet {:?}; build {}; exclude_failing {}",
+        "arthrocut {}; dataset {}; schemas {schemas:?}; json floats correctly rounded; preop {:?}; align {:?}; tokenize {:?}; parquet {:?}; build {}; exclude_failing {}",
         env!("CARGO_PKG_VERSION"),
         super::build::DATASET_VERSION,
         crate::ingest::preop::PreopOptions::default(),
@@ -475,8 +475,9 @@ pub fn build_all(
         .collect();
     let count = |st: Status| outcomes.iter().filter(|o| o.status == st).count();
     // The dataset-wide statistics, once for the batch (each case's commit cleared them);
-    // also after a batch of skipped cases, which completes an interrupted one.
-    if dataset.join("manifest.json").exists() {
+    // also after a batch of skipped cases, which completes an interrupted one. Not when no
+    // case got through: the manifest may be why, and the report of the failures comes first.
+    if count(Status::Built) + count(Status::Skipped) > 0 {
         super::build::merge_dataset_stats(dataset)?;
     }
     Ok(BuildAllReport {

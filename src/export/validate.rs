@@ -87,6 +87,14 @@ pub fn validate_dataset(dataset: &Path) -> Result<ValidateReport> {
             ),
         );
     }
+    if !manifest.cases.is_empty() && manifest.stats.is_empty() {
+        bad(
+            "manifest.json",
+            "`stats` is empty though the dataset has cases (a build-all stopped before its \
+             final merge): rerun build-all, which merges them"
+                .into(),
+        );
+    }
     for (id, rel) in &manifest.cases {
         let p = dataset.join(rel);
         match std::fs::read_to_string(&p) {
