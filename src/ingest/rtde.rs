@@ -2166,6 +2166,87 @@ mod tests {
     }
 
     #[test]
+    fn fast_path_agrees_with_the_slow_path_on_mutated_lines() {
+        // Real rows of the fixture, each mutated (a byte dropped, inserted or replaced, a
+        // delimiter doubled, the line cut), through `line_at` (fast path, then slow) and
+        // through `row` (slow only): the same values to the bit, or the same error.
+        let text = std::fs::read_to_string(fixture().join("robot/rtde.csv")).unwrap();
+        let mut lines = text.lines();
+        let header = lines.next().unwrap();
+        let plan = Plan::new(&ColumnMap::ur_rtde(), header.as_bytes()).unwrap();
+        let rows: Vec<&str> = lines.take(300).collect();
+        let parser = || RowParser {
+            plan: &plan,
+            scratch: vec![0.0; plan.width],
+            starts: vec![0; plan.columns + STARTS_SLACK],
+            part: Part::default(),
+            prev_t: None,
+            prev_line: 0,
+        };
+        let columns = |p: &Part| -> Vec<u64> {
+            let mut v: Vec<u64> = p.t.iter().map(|&t| t as u64).collect();
+            for c in [&p.q, &p.qd, &p.tau] {
+                v.extend(c.iter().map(|x| x.to_bits()));
+            }
+            v.extend(p.rot.iter().flatten().map(|x| x.to_bits()));
+            v.extend(p.pos.iter().flatten().map(|x| x.to_bits()));
+            v.extend(p.dout.iter().map(|&d| d as u64));
+            v
+        };
+        let alphabet = b"0123456789.- e\rx";
+        let mut rng = 0x1234_5678_9ABC_DEF1u64;
+        let (mut fast_ok, mut errors) = (0, 0);
+        for (k, row) in rows.iter().enumerate() {
+            for m in 0..12 {
+                rng ^= rng << 13;
+                rng ^= rng >> 7;
+                rng ^= rng << 17;
+                let mut line = row.as_bytes().to_vec();
+                let at = (rng >> 8) as usize % line.len();
+                let c = alphabet[(rng >> 40) as usize % alphabet.len()];
+                match m % 6 {
+                    0 => {}
+                    1 => {
+                        line.remove(at);
+                    }
+                    2 => line.insert(at, c),
+                    3 => line[at] = c,
+                    4 => {
+                        if let Some(d) = line[at..].iter().position(|&b| b == b' ') {
+                            line.insert(at + d, b' ');
+                        }
+                    }
+                    _ => line.truncate(at),
+                }
+                // The buffer runs on into the next row, as in `parse_range`.
+                let next = rows[(k + 1) % rows.len()];
+                let mut buf = line.clone();
+                buf.push(b'\n');
+                buf.extend_from_slice(next.as_bytes());
+                let (mut a, mut b) = (parser(), parser());
+                let ra = a.line_at(&buf, line.len(), 7);
+                let rb = b.row(&line, 7, false);
+                assert_eq!(
+                    ra,
+                    rb,
+                    "line {k} mutation {m}: {:?}",
+                    String::from_utf8_lossy(&line)
+                );
+                assert_eq!(columns(&a.part), columns(&b.part), "line {k} mutation {m}");
+                if rb.is_ok() && !line.is_empty() {
+                    fast_ok += 1;
+                } else {
+                    errors += 1;
+                }
+            }
+        }
+        assert!(
+            fast_ok > 300 && errors > 300,
+            "{fast_ok} parsed, {errors} refused"
+        );
+    }
+
+    #[test]
     fn rotation_vectors_near_zero_and_pi() {
         let q = quaternion_from_rotvec([0.0, 0.0, 0.0]);
         assert_eq!(q, [1.0, 0.0, 0.0, 0.0]);
