@@ -2,25 +2,9 @@
 //! synthetic cases with one and with two jobs (the "uses both cores" check).
 //! `ARTHROCUT_BENCH_PROFILE=tiny` gives a quick run.
 
-use std::path::PathBuf;
-use std::time::Instant;
-
 use arthrocut::export::build_all::{BuildAllOptions, build_all};
 use arthrocut::synth::{Profile, SynthOptions, generate};
-
-/// CPU seconds this process has used (user + system), from `/proc/self/stat`.
-fn cpu_s() -> f64 {
-    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
-    let fields: Vec<&str> = stat
-        .rsplit_once(')')
-        .map_or(Vec::new(), |(_, r)| r.split_whitespace().collect());
-    // utime and stime are fields 14 and 15 of stat(5), i.e. 11 and 12 after the name.
-    let ticks: f64 = [11, 12]
-        .iter()
-        .filter_map(|&i| fields.get(i)?.parse::<f64>().ok())
-        .sum();
-    ticks / 100.0 // USER_HZ
-}
+use std::path::PathBuf;
 
 fn main() {
     let profile = match std::env::var("ARTHROCUT_BENCH_PROFILE").as_deref() {
@@ -44,9 +28,8 @@ fn main() {
             force: false,
             build: Default::default(),
         };
-        let (wall, cpu) = (Instant::now(), cpu_s());
         let report = build_all(&cases, &dataset, &options, &|_| {}).expect("build-all");
-        let (wall, cpu) = (wall.elapsed().as_secs_f64(), cpu_s() - cpu);
+        let (wall, cpu) = (report.wall_s, report.cpu_s.unwrap_or(f64::NAN));
         assert_eq!(report.built, cases.len(), "every case built");
         println!(
             "build-all --jobs {jobs} over {} {profile:?} cases: {wall:.2} s wall, {cpu:.2} s CPU = {:.2} cores busy",

@@ -17,17 +17,7 @@ use nalgebra::{Point3, Vector3};
 fn regenerating_the_fixture_gives_identical_bytes() {
     let dir = tempdir();
     let out = dir.path().join("tiny");
-    let seed = FIXTURE_SEED.to_string();
-    let r = arthrocut(&[
-        "synth",
-        "--out",
-        out.to_str().unwrap(),
-        "--profile",
-        "tiny",
-        "--seed",
-        &seed,
-    ]);
-    assert!(r.ok, "{}", r.stderr);
+    synth_tiny(&out, &[]);
     let (want, got) = (tree(&fixture()), tree(&out));
     assert_eq!(want, got, "file lists differ");
     for rel in &want {

@@ -759,14 +759,7 @@ fn parse_range(
     let mut remaining = end.saturating_sub(start);
     let mut buf = vec![0u8; CSV_BUFFER_BYTES.min(remaining as usize + 1).max(64)];
     let (mut lo, mut hi) = (0usize, 0usize);
-    let mut rp = RowParser {
-        plan,
-        scratch: vec![0.0; plan.width],
-        starts: vec![0; plan.columns + STARTS_SLACK],
-        part: Part::default(),
-        prev_t: None,
-        prev_line: 0,
-    };
+    let mut rp = RowParser::new(plan);
     let mut line = 0u64;
     let mut sized = false;
     loop {
@@ -1248,7 +1241,19 @@ fn parse_time_ns(cell: &[u8], digits: u32) -> std::result::Result<i64, &'static 
     Ok(if neg { -ns } else { ns })
 }
 
-impl RowParser<'_> {
+impl<'p> RowParser<'p> {
+    /// A parser of `plan`'s rows with nothing parsed yet.
+    fn new(plan: &'p Plan) -> Self {
+        RowParser {
+            plan,
+            scratch: vec![0.0; plan.width],
+            starts: vec![0; plan.columns + STARTS_SLACK],
+            part: Part::default(),
+            prev_t: None,
+            prev_line: 0,
+        }
+    }
+
     fn reserve(&mut self, rows: usize) {
         let rows = rows.min(1 << 28);
         let p = self.plan;
@@ -2175,14 +2180,7 @@ mod tests {
         let header = lines.next().unwrap();
         let plan = Plan::new(&ColumnMap::ur_rtde(), header.as_bytes()).unwrap();
         let rows: Vec<&str> = lines.take(300).collect();
-        let parser = || RowParser {
-            plan: &plan,
-            scratch: vec![0.0; plan.width],
-            starts: vec![0; plan.columns + STARTS_SLACK],
-            part: Part::default(),
-            prev_t: None,
-            prev_line: 0,
-        };
+        let parser = || RowParser::new(&plan);
         let columns = |p: &Part| -> Vec<u64> {
             let mut v: Vec<u64> = p.t.iter().map(|&t| t as u64).collect();
             for c in [&p.q, &p.qd, &p.tau] {
