@@ -37,7 +37,7 @@ use serde::Deserialize;
 use crate::error::{Error, IoContext, Result};
 use crate::ingest::case::McapTopics;
 use crate::ingest::rtde::{make_sign_continuous, unit_quaternion};
-use crate::ingest::stream::{RobotStream, StreamReader, TimeSource};
+use crate::ingest::stream::{Column, RobotStream, StreamReader, TimeSource};
 
 /// Largest MCAP record (and chunk) the reader buffers; a corrupt length field beyond this is
 /// an error instead of a huge allocation. rosbag2 writes 4 MiB chunks by default.
@@ -779,11 +779,11 @@ impl<'r> State<'r> {
             let arrival = to_i64(&log_time)?;
             out.arrival_ns = order.iter().map(|&i| arrival[i]).collect();
         }
-        let gather = |v: &[f64]| -> Vec<f64> {
+        let gather = |v: &[f64]| -> Column<f64> {
             if v.is_empty() {
-                return Vec::new();
+                return Column::new();
             }
-            let mut o = Vec::with_capacity(v.len());
+            let mut o = Column::with_capacity(v.len());
             for &i in &order {
                 o.extend_from_slice(&v[i * n..(i + 1) * n]);
             }
@@ -811,8 +811,8 @@ impl<'r> State<'r> {
             };
             let nan4 = [f64::NAN; 4];
             let nan3 = [f64::NAN; 3];
-            out.tcp_rotation_wxyz = Vec::with_capacity(out.len());
-            out.tcp_translation_mm = Vec::with_capacity(out.len());
+            out.tcp_rotation_wxyz = Column::with_capacity(out.len());
+            out.tcp_translation_mm = Column::with_capacity(out.len());
             let mut k = 0usize;
             for &t_j in &out.t_dev_ns {
                 while k + 1 < ts.len() && ts[k + 1] <= t_j {

@@ -5,6 +5,7 @@
 
 pub mod case;
 pub mod case_streams;
+pub mod column;
 pub mod console;
 pub mod deid;
 pub mod dicom;

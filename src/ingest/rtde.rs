@@ -17,7 +17,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, IoContext, Result};
-use crate::ingest::stream::{RobotStream, StreamReader, TimeSource};
+use crate::ingest::stream::{Column, RobotStream, StreamReader, TimeSource};
 
 /// Size of the reused read buffer; a single line longer than this is an error.
 pub const CSV_BUFFER_BYTES: usize = 1 << 20;
@@ -725,13 +725,13 @@ struct Part {
     /// Relative line of each sample's first and last row, for the cross-part time check.
     first_row_line: u64,
     last_row_line: u64,
-    t: Vec<i64>,
-    q: Vec<f64>,
-    qd: Vec<f64>,
-    tau: Vec<f64>,
-    rot: Vec<[f64; 4]>,
-    pos: Vec<[f64; 3]>,
-    dout: Vec<u32>,
+    t: Column<i64>,
+    q: Column<f64>,
+    qd: Column<f64>,
+    tau: Column<f64>,
+    rot: Column<[f64; 4]>,
+    pos: Column<[f64; 3]>,
+    dout: Column<u32>,
 }
 
 struct RowParser<'p> {
@@ -1158,7 +1158,7 @@ fn cell_starts(b: &[u8], len: usize, d: u8, starts: &mut [u32]) -> Option<usize>
 
 /// Appends a row's cells to a column: a fixed-size copy for the common widths.
 #[inline(always)]
-fn push_cells(v: &mut Vec<f64>, s: &[f64]) {
+fn push_cells(v: &mut Column<f64>, s: &[f64]) {
     match *s {
         [a, b, c, d, e, f] => v.extend_from_slice(&[a, b, c, d, e, f]),
         [a, b, c, d, e, f, g] => v.extend_from_slice(&[a, b, c, d, e, f, g]),
@@ -1773,7 +1773,7 @@ fn split_points(path: &Path, header_end: u64, len: u64, parts: usize) -> Result<
 }
 
 /// Reserves `more` in a column the plan fills (left empty otherwise).
-fn reserve_if_used<T>(v: &mut Vec<T>, more: usize) {
+fn reserve_if_used<T: bytemuck::Pod>(v: &mut Column<T>, more: usize) {
     if !v.is_empty() {
         v.reserve_exact(more);
     }

@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::error::Result;
+pub use crate::ingest::column::Column;
 
 /// Status of one pose sample (NDI tool states, PLUS `TransformStatus`, canonical CSV).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
@@ -130,23 +131,23 @@ pub struct RobotStream {
     /// Joint names (from the log, or `q0..` when it has none).
     pub joint_names: Vec<String>,
     /// Device timestamps, ns.
-    pub t_dev_ns: Vec<i64>,
+    pub t_dev_ns: Column<i64>,
     /// Joint positions, rad; `joints` values per sample, sample-major.
-    pub q_rad: Vec<f64>,
+    pub q_rad: Column<f64>,
     /// Joint velocities, rad/s (same layout; empty when the log has none).
-    pub qd_rad_s: Vec<f64>,
+    pub qd_rad_s: Column<f64>,
     /// Joint torques, N·m (same layout; empty when the log has none).
-    pub tau_nm: Vec<f64>,
+    pub tau_nm: Column<f64>,
     /// TCP pose in the base frame: `[w, x, y, z]` (empty when the log has none).
-    pub tcp_rotation_wxyz: Vec<[f64; 4]>,
+    pub tcp_rotation_wxyz: Column<[f64; 4]>,
     /// TCP position in the base frame, mm (empty when the log has none).
-    pub tcp_translation_mm: Vec<[f64; 3]>,
+    pub tcp_translation_mm: Column<[f64; 3]>,
     /// Digital output bits (empty when the log has none).
-    pub digital_out: Vec<u32>,
+    pub digital_out: Column<u32>,
     /// Host arrival time of each sample (an MCAP message's `log_time`, on the recorder's
     /// clock), a second clock evidence beside the device stamp; empty when the log has none
     /// or its device stamps already are arrival times.
-    pub arrival_ns: Vec<i64>,
+    pub arrival_ns: Column<i64>,
 }
 
 impl RobotStream {
