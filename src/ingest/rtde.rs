@@ -734,8 +734,25 @@ struct Part {
     dout: Column<u32>,
 }
 
+/// Rows parsed since the last [`RowParser::flush`]: `Vec`s that keep their capacity, so
+/// appending a row is a few stores (a [`Column`] append checks its storage kind first).
+#[derive(Debug, Default)]
+struct Batch {
+    t: Vec<i64>,
+    q: Vec<f64>,
+    qd: Vec<f64>,
+    tau: Vec<f64>,
+    rot: Vec<[f64; 4]>,
+    pos: Vec<[f64; 3]>,
+    dout: Vec<u32>,
+}
+
+/// Rows per [`Batch`] (about 100 KB for a UR row: stays in L2).
+const BATCH_ROWS: usize = 512;
+
 struct RowParser<'p> {
     plan: &'p Plan,
+    batch: Batch,
     scratch: Vec<f64>,
     /// The fast path's cell starts of the current line ([`cell_starts`]).
     starts: Vec<u32>,
@@ -815,6 +832,7 @@ fn parse_range(
             }));
         }
     }
+    rp.flush();
     rp.part.lines = line;
     Ok(Ok(rp.part))
 }
@@ -1158,7 +1176,7 @@ fn cell_starts(b: &[u8], len: usize, d: u8, starts: &mut [u32]) -> Option<usize>
 
 /// Appends a row's cells to a column: a fixed-size copy for the common widths.
 #[inline(always)]
-fn push_cells(v: &mut Column<f64>, s: &[f64]) {
+fn push_cells(v: &mut Vec<f64>, s: &[f64]) {
     match *s {
         [a, b, c, d, e, f] => v.extend_from_slice(&[a, b, c, d, e, f]),
         [a, b, c, d, e, f, g] => v.extend_from_slice(&[a, b, c, d, e, f, g]),
@@ -1244,8 +1262,20 @@ fn parse_time_ns(cell: &[u8], digits: u32) -> std::result::Result<i64, &'static 
 impl<'p> RowParser<'p> {
     /// A parser of `plan`'s rows with nothing parsed yet.
     fn new(plan: &'p Plan) -> Self {
+        let (j, n) = (plan.joints, BATCH_ROWS);
+        let used = |yes: bool, k: usize| if yes { k } else { 0 };
+        let batch = Batch {
+            t: Vec::with_capacity(n),
+            q: Vec::with_capacity(n * j),
+            qd: Vec::with_capacity(used(plan.has_qd, n * j)),
+            tau: Vec::with_capacity(used(plan.has_tau, n * j)),
+            rot: Vec::with_capacity(used(plan.tcp.is_some(), n)),
+            pos: Vec::with_capacity(used(plan.tcp.is_some(), n)),
+            dout: Vec::with_capacity(used(plan.has_do, n)),
+        };
         RowParser {
             plan,
+            batch,
             scratch: vec![0.0; plan.width],
             starts: vec![0; plan.columns + STARTS_SLACK],
             part: Part::default(),
@@ -1561,29 +1591,52 @@ impl<'p> RowParser<'p> {
 
         let j = plan.joints;
         let s = &self.scratch;
-        let part = &mut self.part;
-        part.t.push(t);
-        push_cells(&mut part.q, &s[..j]);
+        let rows = &mut self.batch;
+        rows.t.push(t);
+        push_cells(&mut rows.q, &s[..j]);
         let mut k = j;
         if plan.has_qd {
-            push_cells(&mut part.qd, &s[k..k + j]);
+            push_cells(&mut rows.qd, &s[k..k + j]);
             k += j;
         }
         if plan.has_tau {
-            push_cells(&mut part.tau, &s[k..k + j]);
+            push_cells(&mut rows.tau, &s[k..k + j]);
         }
         if let Some((layout, to_mm)) = plan.tcp {
             let cells = &s[plan.tcp_at..plan.tcp_at + layout.cells()];
             let (rot, pos) = tcp_pose(layout, cells)
                 .map_err(|why| format!("TCP columns {}: {why}", plan.tcp_names))?;
-            part.rot.push(rot);
-            part.pos
+            rows.rot.push(rot);
+            rows.pos
                 .push([pos[0] * to_mm, pos[1] * to_mm, pos[2] * to_mm]);
         }
         if plan.has_do {
-            part.dout.push(dout);
+            rows.dout.push(dout);
+        }
+        if rows.t.len() >= BATCH_ROWS {
+            self.flush();
         }
         Ok(())
+    }
+
+    /// Moves the batch's rows into the part's columns.
+    #[inline(never)]
+    fn flush(&mut self) {
+        let (b, p) = (&mut self.batch, &mut self.part);
+        p.t.extend_from_slice(&b.t);
+        p.q.extend_from_slice(&b.q);
+        p.qd.extend_from_slice(&b.qd);
+        p.tau.extend_from_slice(&b.tau);
+        p.rot.extend_from_slice(&b.rot);
+        p.pos.extend_from_slice(&b.pos);
+        p.dout.extend_from_slice(&b.dout);
+        b.t.clear();
+        b.q.clear();
+        b.qd.clear();
+        b.tau.clear();
+        b.rot.clear();
+        b.pos.clear();
+        b.dout.clear();
     }
 }
 
@@ -2224,6 +2277,8 @@ mod tests {
                 let (mut a, mut b) = (parser(), parser());
                 let ra = a.line_at(&buf, line.len(), 7);
                 let rb = b.row(&line, 7, false);
+                a.flush();
+                b.flush();
                 assert_eq!(
                     ra,
                     rb,
