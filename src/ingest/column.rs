@@ -130,18 +130,32 @@ impl<T: Pod> Column<T> {
     }
 
     /// Appends one value.
-    #[inline]
+    #[inline(always)]
     pub fn push(&mut self, value: T) {
         self.extend_from_slice(&[value]);
     }
 
-    /// Appends a copy of `values`.
-    #[inline]
+    /// Appends a copy of `values`. The common case (room left) is inline; growing, which
+    /// may move the values into a map, is not.
+    #[inline(always)]
     pub fn extend_from_slice(&mut self, values: &[T]) {
-        if self.capacity() - self.len() < values.len() {
-            // Also where a growing heap column moves into a map.
-            self.reserve(values.len());
+        match &mut self.store {
+            Store::Heap(v) if v.capacity() - v.len() >= values.len() => v.extend_from_slice(values),
+            #[cfg(target_os = "linux")]
+            Store::Mapped { map, len } if map.len() / size_of::<T>() - *len >= values.len() => {
+                let end = *len + values.len();
+                bytemuck::cast_slice_mut::<u8, T>(&mut map[..])[*len..end].copy_from_slice(values);
+                *len = end;
+            }
+            _ => self.grow_and_extend(values),
         }
+    }
+
+    #[cold]
+    #[inline(never)]
+    fn grow_and_extend(&mut self, values: &[T]) {
+        // Also where a growing heap column moves into a map.
+        self.reserve(values.len());
         match &mut self.store {
             Store::Heap(v) => v.extend_from_slice(values),
             #[cfg(target_os = "linux")]
