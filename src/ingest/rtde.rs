@@ -375,7 +375,16 @@ impl RtdeCsvReader {
             .par_iter()
             .enumerate()
             .map(|(k, &(a, b))| {
-                parse_range(path, &plan, a, b, k + 1 == n, (len - header_end) / n as u64)
+                // The first part's columns become the stream's (`assemble`): room for the
+                // whole file (and an eighth more, for rows longer than its first) means the
+                // others are copied in without moving it. Only touched pages cost memory.
+                let body = len - header_end;
+                let estimate = if k == 0 {
+                    body + body / 8
+                } else {
+                    body / n as u64
+                };
+                parse_range(path, &plan, a, b, k + 1 == n, estimate)
             })
             .collect();
         // Errors in file order; a part's relative line numbers become absolute by adding
