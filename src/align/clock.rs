@@ -1310,7 +1310,8 @@ fn match_output_syncs(robot: &RobotStream, console: &ConsoleLog) -> Result<Outpu
                 syncs.push((t, v));
             }
         }
-        let value = |k: usize| ((robot.digital_out[k] >> bit) & 1) as u8;
+        let dout = robot.digital_out.as_slice();
+        let value = |k: usize| ((dout[k] >> bit) & 1) as u8;
         let edges: Vec<(usize, u8)> = (1..robot.len())
             .filter(|&k| value(k) != value(k - 1))
             .map(|k| (k, value(k)))

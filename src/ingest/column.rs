@@ -13,8 +13,9 @@ use std::ops::{Deref, DerefMut};
 use bytemuck::Pod;
 
 /// Capacity in bytes from which a column is mapped (twice a huge page: a smaller one gains
-/// little and would round up to a whole huge page).
-pub const MAPPED_MIN_BYTES: usize = 4 << 20;
+/// little and would round up to a whole huge page). The crate's unit tests map from 64 KiB,
+/// so every reader test with a few thousand rows fills mapped columns.
+pub const MAPPED_MIN_BYTES: usize = if cfg!(test) { 64 << 10 } else { 4 << 20 };
 
 /// A growable array of plain values with `Vec`'s interface for what the readers need:
 /// `push`, `extend_from_slice`, `reserve`, and a slice view through `Deref`.
@@ -366,5 +367,28 @@ mod tests {
         assert!(c.capacity() >= 2 * n);
         assert_eq!(c[c.len() - 6..], row);
         assert_eq!(c.chunks(6).filter(|r| *r == row).count(), c.len() / 6);
+    }
+
+    #[test]
+    fn a_mapped_column_fills_exactly_truncates_and_grows_again() {
+        let n = MAPPED_MIN_BYTES / 8;
+        let mut c: Column<f64> = Column::with_capacity(n);
+        #[cfg(target_os = "linux")]
+        assert!(c.is_mapped());
+        let values: Vec<f64> = (0..n).map(|k| k as f64).collect();
+        c.extend_from_slice(&values);
+        assert_eq!((c.len(), c.capacity()), (n, n), "filled exactly, no growth");
+        c.reserve(0);
+        assert_eq!(c.capacity(), n, "reserve with room left changes nothing");
+        c.push(-1.0);
+        assert!(c.capacity() >= 2 * n);
+        assert_eq!(c[n], -1.0);
+        assert_eq!(&c[..n], &values[..]);
+        c.truncate(3);
+        c.push(7.0);
+        assert_eq!(&c[..], &[0.0, 1.0, 2.0, 7.0]);
+        let cap = c.capacity();
+        c.reserve(10);
+        assert_eq!(c.capacity(), cap, "room for 10 more already");
     }
 }

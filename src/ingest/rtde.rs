@@ -376,7 +376,7 @@ impl RtdeCsvReader {
             .enumerate()
             .map(|(k, &(a, b))| {
                 // The first part's columns become the stream's (`assemble`): room for the
-                // whole file (and an eighth more, for rows longer than its first) means the
+                // whole file (and an eighth more, for rows shorter than its first) means the
                 // others are copied in without moving it. Only touched pages cost memory.
                 let body = len - header_end;
                 let estimate = if k == 0 {
@@ -808,7 +808,10 @@ fn parse_range(
             // Pre-size the columns from the first line's length.
             sized = true;
             if let Some(i) = memchr::memchr(b'\n', data) {
-                rp.reserve((estimate / (i as u64 + 1)) as usize + 16);
+                // A row has at least a byte and a delimiter per cell: a short (say blank)
+                // first line cannot make the estimate absurd.
+                let row_bytes = (i as u64 + 1).max(2 * plan.columns as u64);
+                rp.reserve((estimate / row_bytes) as usize + 16);
             }
         }
         while let Some(i) = memchr::memchr(b'\n', &data[lo..]) {
@@ -1880,8 +1883,9 @@ fn assemble(
         }
         line_base += p.lines;
         if first {
-            // The first part's columns become the stream's, grown in place for the rest
-            // (a large block is remapped, not copied): only the later parts are copied.
+            // The first part's columns become the stream's. `read_parallel` sized them for
+            // the whole file, so only the later parts are copied in (a short estimate costs
+            // one more copy of the first part here).
             first = false;
             let rest = rows - p.t.len();
             let j = plan.joints;
@@ -1972,6 +1976,35 @@ mod tests {
         let r = RtdeCsvReader::ur_rtde();
         let p = r.read_parallel(&case.join("robot/rtde.csv"), 7).unwrap();
         assert_eq!(p, s);
+        // Unit tests map columns from 64 KiB: both reads filled huge-page maps.
+        #[cfg(target_os = "linux")]
+        assert!(s.q_rad.is_mapped() && p.q_rad.is_mapped() && p.tcp_rotation_wxyz.is_mapped());
+    }
+
+    #[test]
+    fn a_blank_first_row_does_not_inflate_the_column_estimate() {
+        // Columns are sized from the first data line; a blank one is a valid line and must
+        // not make the estimate one row per byte.
+        let dir = tempfile::tempdir().unwrap();
+        let mut text = format!("{UR_HEADER}\n\r\n");
+        for k in 0..3000 {
+            text.push_str(&ur_row(&format!("{}.{:03}", 10 + k / 1000, k % 1000), 0.25));
+            text.push('\n');
+        }
+        let p = write(&dir, "rtde.csv", &text);
+        let r = RtdeCsvReader::ur_rtde();
+        for s in [
+            r.read_sequential(&p).unwrap(),
+            r.read_parallel(&p, 3).unwrap(),
+        ] {
+            assert_eq!(s.len(), 3000);
+            let bytes = s.q_rad.capacity() * 8;
+            assert!(
+                bytes < 2 * text.len(),
+                "{bytes} bytes of q for a {} B file",
+                text.len()
+            );
+        }
     }
 
     #[test]
