@@ -155,17 +155,9 @@ impl<T: Pod> Column<T> {
     #[cold]
     #[inline(never)]
     fn grow_and_extend(&mut self, values: &[T]) {
-        // Also where a growing heap column moves into a map.
+        // Also where a growing heap column moves into a map; then there is room.
         self.reserve(values.len());
-        match &mut self.store {
-            Store::Heap(v) => v.extend_from_slice(values),
-            #[cfg(target_os = "linux")]
-            Store::Mapped { map, len } => {
-                let end = *len + values.len();
-                bytemuck::cast_slice_mut::<u8, T>(&mut map[..])[*len..end].copy_from_slice(values);
-                *len = end;
-            }
-        }
+        self.extend_from_slice(values);
     }
 
     /// The values.
