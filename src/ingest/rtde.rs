@@ -1274,20 +1274,10 @@ fn parse_time_ns(cell: &[u8], digits: u32) -> std::result::Result<i64, &'static 
 impl<'p> RowParser<'p> {
     /// A parser of `plan`'s rows with nothing parsed yet.
     fn new(plan: &'p Plan) -> Self {
-        let (j, n) = (plan.joints, BATCH_ROWS);
-        let used = |yes: bool, k: usize| if yes { k } else { 0 };
-        let batch = Batch {
-            t: Vec::with_capacity(n),
-            q: Vec::with_capacity(n * j),
-            qd: Vec::with_capacity(used(plan.has_qd, n * j)),
-            tau: Vec::with_capacity(used(plan.has_tau, n * j)),
-            rot: Vec::with_capacity(used(plan.tcp.is_some(), n)),
-            pos: Vec::with_capacity(used(plan.tcp.is_some(), n)),
-            dout: Vec::with_capacity(used(plan.has_do, n)),
-        };
         RowParser {
             plan,
-            batch,
+            // Its vectors grow during the first batch and keep their capacity after that.
+            batch: Batch::default(),
             scratch: vec![0.0; plan.width],
             starts: vec![0; plan.columns + STARTS_SLACK],
             part: Part::default(),
