@@ -7,6 +7,8 @@ pub mod case;
 pub mod case_streams;
 pub mod column;
 pub mod console;
+#[cfg(all(target_arch = "x86_64", target_feature = "ssse3"))]
+mod decimal;
 pub mod deid;
 pub mod dicom;
 pub mod mcap_robot;

@@ -477,36 +477,6 @@ enum Op {
     Skip(u32),
 }
 
-/// One step of the fast row path: like [`Op`], but runs of floats stored at consecutive
-/// scratch slots are one step.
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum FastOp {
-    Time,
-    /// `n` float cells stored at `scratch[k..k + n]`.
-    Vals(u32, u32),
-    Do,
-    Skip(u32),
-}
-
-/// [`Op`]s as [`FastOp`]s.
-fn fast_ops(ops: &[Op]) -> Vec<FastOp> {
-    let mut out: Vec<FastOp> = Vec::new();
-    for &op in ops {
-        let c = match op {
-            Op::Time => FastOp::Time,
-            Op::Do => FastOp::Do,
-            Op::Val(k) => FastOp::Vals(k, 1),
-            Op::Skip(n) => FastOp::Skip(n),
-        };
-        match (out.last_mut(), c) {
-            (Some(FastOp::Vals(k, n)), FastOp::Vals(k2, 1)) if *k + *n == k2 => *n += 1,
-            (Some(FastOp::Skip(n)), FastOp::Skip(m)) => *n += m,
-            (_, c) => out.push(c),
-        }
-    }
-    out
-}
-
 #[derive(Debug, Clone)]
 struct Plan {
     delim: u8,
@@ -527,8 +497,11 @@ struct Plan {
     /// First scratch index of the TCP cells, and header names of the TCP group for messages.
     tcp_at: usize,
     tcp_names: String,
-    /// The fast path's steps, one per cell or run of cells.
-    fast: Vec<FastOp>,
+    /// The fast path's columns: the timestamp's, each scratch slot's (`val_cols[k]` is
+    /// stored at `scratch[k]`) and the digital outputs'.
+    time_col: u32,
+    val_cols: Vec<u32>,
+    do_col: Option<u32>,
 }
 
 fn header_cells(header: &[u8], delim: u8) -> Vec<String> {
@@ -689,9 +662,10 @@ impl Plan {
                 format!("`{first}`..`{last}` ({:?})", t.layout)
             })
             .unwrap_or_default();
-        let fast = fast_ops(&ops);
         Ok(Plan {
-            fast,
+            time_col: time_col as u32,
+            val_cols: vals.iter().map(|&c| c as u32).collect(),
+            do_col: do_col.map(|c| c as u32),
             delim,
             ops,
             op_col,
@@ -1008,12 +982,8 @@ const POW10_I64: [i64; 10] = [
 /// The eight bytes at `b[i..]` (lowest first), if there are eight.
 #[inline(always)]
 fn load8(b: &[u8], i: usize) -> Option<u64> {
-    match b.get(i..)? {
-        [a0, a1, a2, a3, a4, a5, a6, a7, ..] => {
-            Some(u64::from_le_bytes([*a0, *a1, *a2, *a3, *a4, *a5, *a6, *a7]))
-        }
-        _ => None,
-    }
+    let w: [u8; 8] = b.get(i..i.checked_add(8)?)?.try_into().ok()?;
+    Some(u64::from_le_bytes(w))
 }
 
 /// Eight ASCII digits (first digit in the lowest byte; zero bytes count as `0`) as a number:
@@ -1031,52 +1001,73 @@ fn low_digits(w: u64, k: usize) -> u64 {
     eight_digits(w << (8 * (8 - k)))
 }
 
-/// The eight bytes of `win` from `at & 15`, lowest first (the mask keeps the index provably
-/// in bounds: no check).
+/// Non-digit flags of `w`: bit 7 of each byte that is not an ASCII digit.
 #[inline(always)]
-fn win8(win: &[u8; 32], at: usize) -> u64 {
-    let at = at & 15;
-    match win[at..at + 8] {
-        [a0, a1, a2, a3, a4, a5, a6, a7] => u64::from_le_bytes([a0, a1, a2, a3, a4, a5, a6, a7]),
-        _ => 0,
+fn non_digits(w: u64) -> u64 {
+    let x = w ^ ZEROS;
+    (x.wrapping_add(0x7676_7676_7676_7676) | x) & HIGHS
+}
+
+/// The eight bytes that end at `b[e]` (exclusive), lowest first; bytes before the start of
+/// `b` read as zero.
+#[inline(always)]
+fn load8_ending_at(b: &[u8], e: usize) -> Option<u64> {
+    match e.checked_sub(8) {
+        Some(i) => load8(b, i),
+        None => load8(b, 0)?.checked_shl(8 * (8 - e as u32)),
     }
 }
 
-/// Fast path of a float cell of the shape `-?D{1,7}.D{1,8}` starting at `b[i]`: the value,
-/// the end of the number and the byte there (the caller checks it is the delimiter or the
-/// line end). `None` for any other shape, or when fewer than 32 bytes follow `i`.
+/// Fast path of the float cell `b[s..e]` (`e`: its delimiter or the line end) of the shape
+/// `-?D{1,7}.D{1,8}`; `None` for any other shape, or when `b` ends within 8 bytes of `s`.
 ///
+/// Both words are loaded from the known bounds, the integer digits from the start and the
+/// fraction from the end, so neither waits for the other to be scanned: the cells of a row
+/// overlap in the CPU. A `-` is read as a leading `0` digit and applied with `copysign`.
 /// The value is `m / 10^n` with `m < 10^15 < 2^53` exact, so the division is correctly
 /// rounded: bit-identical to `str::parse::<f64>`.
 #[inline(always)]
-fn float_cell(b: &[u8], i: usize) -> Option<(f64, usize, u8)> {
-    let win: &[u8; 32] = b.get(i..i.checked_add(32)?)?.try_into().ok()?;
-    let neg = win[0] == b'-';
-    let sign = SIGNS[neg as usize];
-    let s = neg as usize;
-    let w = win8(win, s);
-    let p = first_non_digit(w);
-    if p.wrapping_sub(1) >= 7 || (w >> (8 * p)) as u8 != b'.' {
+pub(super) fn float_cell(b: &[u8], s: usize, e: usize) -> Option<f64> {
+    let w0 = load8(b, s)?;
+    let f = load8_ending_at(b, e)?;
+    let neg = w0 as u8 == b'-';
+    // '-' ^ 0x1D = '0'.
+    let w = w0 ^ (neg as u64 * 0x1D);
+    // q: digits before the point (the sign counted as a digit); n: digits after it.
+    let q = (non_digits(w).trailing_zeros() / 8) as usize;
+    // Leading zeros without `lzcnt` (not in the x86-64 baseline): reverse the bytes.
+    let n = (non_digits(f).swap_bytes().trailing_zeros() / 8) as usize;
+    if q.wrapping_sub(1) >= 7 || (w >> (8 * q)) as u8 != b'.' || n == 0 || s + q + 1 + n != e {
         return None;
     }
-    let fs = s + p + 1;
-    let f = win8(win, fs);
-    let n = first_non_digit(f);
-    if n == 0 {
-        return None;
-    }
-    let end = fs + n;
-    let term = win[end & 31];
-    let m = if p + n <= 8 {
-        // One conversion: the integer digits, then the fraction's, at the top of a word
-        // (measured 6 % faster per core on the bench case than always converting apart).
-        let c = (w & ((1u64 << (8 * p)) - 1)) | (f << (8 * p));
-        eight_digits(c << (8 * (8 - p - n)))
+    let frac = f & (!0u64 << (8 * (8 - n)));
+    let m = if q + n <= 8 {
+        // One conversion: the integer digits moved down next to the fraction's, at the top
+        // of a word (measured faster per core on the bench case than converting apart).
+        eight_digits(((w << (8 * (8 - q))) >> (8 * n)) | frac)
     } else {
-        low_digits(w, p) * POW10_U64[n] + low_digits(f, n)
+        low_digits(w, q) * POW10_U64[n] + eight_digits(frac)
     };
     let v = (m as i64) as f64 / POW10[n];
-    Some((v.copysign(sign), i + end, term))
+    Some(v.copysign(SIGNS[neg as usize]))
+}
+
+/// The float cells `cols` of a line (`b`, cell starts `starts` as from [`cell_starts`], one
+/// more for the line end) into `out` (`out[k]` from column `cols[k]`), or `None` when one
+/// is not of [`float_cell`]'s shape. Out of line: the loop keeps its constants in registers.
+#[inline(never)]
+fn float_cells(b: &[u8], starts: &[u32], cols: &[u32], out: &mut [f64]) -> Option<()> {
+    for (slot, &c) in out.iter_mut().zip(cols) {
+        let c = c as usize;
+        let s = *starts.get(c)? as usize;
+        let e = (*starts.get(c + 1)? as usize).checked_sub(1)?;
+        #[cfg(all(target_arch = "x86_64", target_feature = "ssse3"))]
+        let v = super::decimal::float_cell(b, s, e).or_else(|| float_cell(b, s, e))?;
+        #[cfg(not(all(target_arch = "x86_64", target_feature = "ssse3")))]
+        let v = float_cell(b, s, e)?;
+        *slot = v;
+    }
+    Some(())
 }
 
 /// Fast path of a timestamp cell `D{1,7}.D{1,digits}` at `b[i]` (`digits` ≤ 9: decimals of
@@ -1404,43 +1395,23 @@ impl<'p> RowParser<'p> {
         // starts[c + 1] - 1 is the end of cell c: its delimiter, or the line end.
         *self.starts.get_mut(cells)? = len as u32 + 1;
         let starts = self.starts.get(..=cells)?;
-        let mut t = 0i64;
-        let mut dout = 0u32;
-        let mut c = 0usize;
-        for &op in &plan.fast {
-            match op {
-                FastOp::Vals(k, n) => {
-                    let k = k as usize;
-                    let slots = self.scratch.get_mut(k..k + n as usize)?;
-                    let bounds = starts.get(c..=c + n as usize)?;
-                    for (slot, w) in slots.iter_mut().zip(bounds.windows(2)) {
-                        let (v, e, _) = float_cell(b, w[0] as usize)?;
-                        if e + 1 != w[1] as usize {
-                            return None;
-                        }
-                        *slot = v;
-                    }
-                    c += n as usize;
-                }
-                FastOp::Skip(n) => c += n as usize,
-                FastOp::Time => {
-                    let (v, e, _) = time_cell(b, *starts.get(c)? as usize, plan.time_digits)?;
-                    if e + 1 != *starts.get(c + 1)? as usize {
-                        return None;
-                    }
-                    t = v;
-                    c += 1;
-                }
-                FastOp::Do => {
-                    let (v, e, _) = uint_cell(b, *starts.get(c)? as usize)?;
-                    if e + 1 != *starts.get(c + 1)? as usize {
-                        return None;
-                    }
-                    dout = v;
-                    c += 1;
-                }
-            }
+        let tc = plan.time_col as usize;
+        let (t, e, _) = time_cell(b, *starts.get(tc)? as usize, plan.time_digits)?;
+        if e + 1 != *starts.get(tc + 1)? as usize {
+            return None;
         }
+        let dout = match plan.do_col {
+            Some(c) => {
+                let c = c as usize;
+                let (v, e, _) = uint_cell(b, *starts.get(c)? as usize)?;
+                if e + 1 != *starts.get(c + 1)? as usize {
+                    return None;
+                }
+                v
+            }
+            None => 0,
+        };
+        float_cells(b, starts, &plan.val_cols, &mut self.scratch)?;
         Some((t, dout))
     }
 
@@ -1642,19 +1613,59 @@ impl<'p> RowParser<'p> {
     }
 }
 
+/// Series coefficients in `t = (θ/2)²`: `cos(θ/2) = Σ COS_SERIES[k]·t^k` and
+/// `sin(θ/2)/θ = Σ SINC_SERIES[k]·t^k`, k ≤ 11.
+const COS_SERIES: [f64; 12] = half_angle_series(0);
+const SINC_SERIES: [f64; 12] = half_angle_series(1);
+
+/// `(-1)^k / (2k + odd)!`, halved for the sine (`sin(θ/2)/θ = ½·sin(θ/2)/(θ/2)`).
+const fn half_angle_series(odd: usize) -> [f64; 12] {
+    let mut c = [0.0; 12];
+    let mut term = if odd == 1 { 0.5 } else { 1.0 };
+    let mut k = 0;
+    while k < 12 {
+        c[k] = term;
+        let n = (2 * k + odd + 1) as f64;
+        term = -term / (n * (n + 1.0));
+        k += 1;
+    }
+    c
+}
+
+/// `Σ c[k]·t^k` in pairs (`c[2j] + c[2j+1]·t`, then Horner in `t²`): half the dependent
+/// steps of plain Horner.
+#[inline(always)]
+fn series(c: &[f64; 12], t: f64) -> f64 {
+    let t2 = t * t;
+    let mut acc = c[10] + c[11] * t;
+    for j in (0..5).rev() {
+        acc = acc * t2 + (c[2 * j] + c[2 * j + 1] * t);
+    }
+    acc
+}
+
 /// Unit quaternion `[w, x, y, z]` of a rotation vector (axis · angle, rad); exact at 0 and
 /// well conditioned up to and beyond π.
+///
+/// Up to θ = √10 (> π, so every rotation in its shortest form) the half-angle cosine and
+/// `sin(θ/2)/θ` come from their Taylor series in θ² (truncation below 2·10⁻¹⁹): no square
+/// root, no `sin`/`cos` call and no branch near 0. Longer vectors use `sin_cos`.
 pub fn quaternion_from_rotvec(r: [f64; 3]) -> [f64; 4] {
     let th2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2];
-    let th = th2.sqrt();
-    let (w, s) = if th < 1e-6 {
-        // sin(θ/2)/θ = 1/2 − θ²/48 + …, cos(θ/2) = 1 − θ²/8 + …
-        (1.0 - th2 / 8.0, 0.5 - th2 / 48.0)
+    if th2 <= 10.0 {
+        let t = 0.25 * th2;
+        let (w, s) = (series(&COS_SERIES, t), series(&SINC_SERIES, t));
+        let q = [w, s * r[0], s * r[1], s * r[2]];
+        // |q|² = 1 + ε with ε a few ulps: 1/|q| = 1 − ε/2 + O(ε²), exact to rounding.
+        let n2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3];
+        let inv = 1.5 - 0.5 * n2;
+        [q[0] * inv, q[1] * inv, q[2] * inv, q[3] * inv]
     } else {
+        let th = th2.sqrt();
         let (sn, cs) = (0.5 * th).sin_cos();
-        (cs, sn / th)
-    };
-    normalize4([w, s * r[0], s * r[1], s * r[2]])
+        let s = sn / th;
+        normalize4([cs, s * r[0], s * r[1], s * r[2]])
+    }
 }
 
 fn normalize4(q: [f64; 4]) -> [f64; 4] {
@@ -2096,17 +2107,10 @@ mod tests {
             let want = cell.parse::<f64>().ok();
             for tail in [" 1.0 2.0 3.0 4.0 5.0 6.0 7.0 8.0", "\r\n", "\n"] {
                 let text = format!("{cell}{tail}{}", " ".repeat(40));
-                if let Some((v, e, term)) = float_cell(text.as_bytes(), 0) {
-                    if e == cell.len() {
-                        taken += 1;
-                        let want = want.unwrap_or_else(|| panic!("{cell:?} taken but not std"));
-                        assert_eq!(v.to_bits(), want.to_bits(), "{cell:?}");
-                        assert_eq!(term, text.as_bytes()[e]);
-                    } else {
-                        // Not a whole cell: the row check rejects it (term is a digit or
-                        // part of the cell).
-                        assert!(e < cell.len(), "{cell:?}");
-                    }
+                if let Some(v) = float_cell(text.as_bytes(), 0, cell.len()) {
+                    taken += 1;
+                    let want = want.unwrap_or_else(|| panic!("{cell:?} taken but not std"));
+                    assert_eq!(v.to_bits(), want.to_bits(), "{cell:?}");
                 }
             }
             // Timestamps and integers.
@@ -2348,6 +2352,25 @@ mod tests {
         make_sign_continuous(&mut col);
         let dot: f64 = (0..4).map(|i| col[0][i] * col[1][i]).sum();
         assert!(dot > 0.999);
+        // The series agrees with `sin_cos` to a few ulps over the whole series range, and
+        // meets it at the √10 switch.
+        let mut worst = 0.0f64;
+        for i in 0..=20_000 {
+            let th = 10f64.sqrt() * i as f64 / 20_000.0 * if i % 2 == 0 { 1.0 } else { -1.0 };
+            let axis = [0.48, -0.6, 0.64]; // unit
+            let r = [axis[0] * th, axis[1] * th, axis[2] * th];
+            let (sn, cs) = (0.5 * th).sin_cos();
+            let want = [cs, sn * axis[0], sn * axis[1], sn * axis[2]];
+            let got = quaternion_from_rotvec(r);
+            for k in 0..4 {
+                worst = worst.max((got[k] - want[k]).abs());
+            }
+        }
+        assert!(worst < 1e-15, "series vs sin_cos: {worst:e}");
+        let below = quaternion_from_rotvec([0.0, 10f64.sqrt(), 0.0]);
+        let above = quaternion_from_rotvec([0.0, 10f64.sqrt() * (1.0 + 1e-15), 0.0]);
+        // (θ itself moves by 3·10⁻¹⁵ here.)
+        assert!((below[0] - above[0]).abs() < 4e-15 && (below[2] - above[2]).abs() < 4e-15);
         // Matrix path agrees with the rotation vector path.
         let v = [0.3, -0.2, 2.9];
         let r = crate::synth::kinematics::rotation_from_rotvec(&nalgebra::Vector3::from(v));
