@@ -17,12 +17,13 @@ use safe_arch::{
     shuffle_av_i8z_all_m128i, sub_i8_m128i,
 };
 
-/// `pshufb` masks by cell length (0..=16) and point position (0..16): output lane `15 - j`
+/// `pshufb` masks by cell length (0..=16; the rest of the 32 rows unused) and point position
+/// (0..16): output lane `15 - j`
 /// takes the `j`-th digit from the end (the point skipped); unused lanes are zeroed (0x80).
-static GATHER: [[[u8; 16]; 16]; 17] = gather_masks();
+static GATHER: [[[u8; 16]; 16]; 32] = gather_masks();
 
-const fn gather_masks() -> [[[u8; 16]; 16]; 17] {
-    let mut t = [[[0x80u8; 16]; 16]; 17];
+const fn gather_masks() -> [[[u8; 16]; 16]; 32] {
+    let mut t = [[[0x80u8; 16]; 16]; 32];
     let mut len = 0;
     while len <= 16 {
         let mut dot = 0;
@@ -43,21 +44,30 @@ const fn gather_masks() -> [[[u8; 16]; 16]; 17] {
     t
 }
 
-/// 10^k for k ≤ 14: exact, so `m / 10^k` is correctly rounded for m ≤ 2^53.
-const POW10: [f64; 15] = [
-    1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9, 1e10, 1e11, 1e12, 1e13, 1e14,
-];
-
-/// `copysign` sources for a positive and a negative cell.
-const SIGNS: [f64; 2] = [1.0, -1.0];
+/// ±10^k for k ≤ 15 (`[positive, negative]`): exact, so `m / 10^k` is correctly rounded for
+/// m ≤ 2^53. Dividing by −10^k gives the sign with no extra step, `-0.0` included.
+const DIVISORS: [[f64; 16]; 2] = {
+    let mut t = [[1.0; 16]; 2];
+    let mut k = 1;
+    while k < 16 {
+        t[0][k] = t[0][k - 1] * 10.0;
+        k += 1;
+    }
+    k = 0;
+    while k < 16 {
+        t[1][k] = -t[0][k];
+        k += 1;
+    }
+    t
+};
 
 /// The cell `b[s..e]` (`e`: its delimiter or the line end) as `f64`, when it is `-?D*.D+`
 /// with at least one integer digit or a sign, at most 16 bytes, and 16 bytes of `b` are
 /// readable from `s`; `None` otherwise (the caller's general path decides).
 ///
 /// At most 15 digits, so the mantissa `m < 10^15 < 2^53` is exact and `m / 10^n` correctly
-/// rounded: bit-identical to `str::parse::<f64>`. A `-` is a leading zero digit here and is
-/// applied with `copysign` (so `-0.0` keeps its sign).
+/// rounded: bit-identical to `str::parse::<f64>`. A `-` is a leading zero digit here and
+/// the divisor's sign.
 #[inline(always)]
 pub(super) fn float_cell(b: &[u8], s: usize, e: usize) -> Option<f64> {
     let len = e.wrapping_sub(s);
@@ -86,7 +96,9 @@ pub(super) fn float_cell(b: &[u8], s: usize, e: usize) -> Option<f64> {
     {
         return None;
     }
-    let mask = load_unaligned_m128i(&GATHER[len][dot]);
+    // `len ≤ 16` and `dot < len - 1` were checked; the masks keep the indices visibly in
+    // bounds (no check is compiled).
+    let mask = load_unaligned_m128i(&GATHER[len & 31][dot & 15]);
     let g = shuffle_av_i8z_all_m128i(bitandnot_m128i(minus, d), mask);
     // Digit pairs, then groups of 4, then of 8: [high 8 digits, low 8 digits, …].
     let p2 = mul_u8i8_add_horizontal_saturating_m128i(
@@ -101,8 +113,7 @@ pub(super) fn float_cell(b: &[u8], s: usize, e: usize) -> Option<f64> {
     );
     let halves = get_i64_from_m128i_s(p8) as u64;
     let m = (halves & 0xFFFF_FFFF) * 100_000_000 + (halves >> 32);
-    let v = (m as i64) as f64 / POW10[len - 1 - dot];
-    Some(v.copysign(SIGNS[neg as usize]))
+    Some((m as i64) as f64 / DIVISORS[(neg & 1) as usize][(len - 1 - dot) & 15])
 }
 
 #[cfg(test)]

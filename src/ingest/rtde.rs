@@ -1059,8 +1059,10 @@ pub(super) fn float_cell(b: &[u8], s: usize, e: usize) -> Option<f64> {
 fn float_cells(b: &[u8], starts: &[u32], cols: &[u32], out: &mut [f64]) -> Option<()> {
     for (slot, &c) in out.iter_mut().zip(cols) {
         let c = c as usize;
-        let s = *starts.get(c)? as usize;
-        let e = (*starts.get(c + 1)? as usize).checked_sub(1)?;
+        let &[s, next] = starts.get(c..c + 2)? else {
+            return None;
+        };
+        let (s, e) = (s as usize, (next as usize).checked_sub(1)?);
         #[cfg(all(target_arch = "x86_64", target_feature = "ssse3"))]
         let v = super::decimal::float_cell(b, s, e).or_else(|| float_cell(b, s, e))?;
         #[cfg(not(all(target_arch = "x86_64", target_feature = "ssse3")))]
