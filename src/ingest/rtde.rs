@@ -2,10 +2,11 @@
 //! ([`ColumnMap::ur_rtde`]), libfranka's `logToCSV` ([`ColumnMap::libfranka`]) and any other
 //! vendor's log described by a [`ColumnMap`] (deserialisable from TOML).
 //!
-//! The reader streams the file through one reused, fixed-size buffer: `memchr` finds line ends
-//! and delimiters, numbers are parsed in place from the byte slices (a fused digit loop for the
-//! common `-1.2345678` shape, `fast_float2` for everything else), columns the map does not
-//! need are skipped without being parsed, and nothing is allocated per cell. Timestamps are
+//! The reader streams the file through one reused, fixed-size buffer: `memchr` finds line ends,
+//! one bitmask per 64 bytes the delimiters, and numbers are parsed in place from their known
+//! bounds (the common `-1.2345678` shape in one SSSE3 register, `ingest::decimal`, or in SWAR
+//! words; `fast_float2` for everything else), columns the map does not need are skipped
+//! without being parsed, and nothing is allocated per cell. Timestamps are
 //! parsed as integer + fraction into exact `i64` nanoseconds, never through `f64`.
 //! [`RtdeCsvReader::read_parallel`] splits the file into byte ranges at line boundaries and
 //! parses them on the rayon pool.
