@@ -478,6 +478,30 @@ enum Op {
     Skip(u32),
 }
 
+/// `n` adjacent float columns from `col`, stored at `scratch[slot..slot + n]`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct ValRun {
+    col: u32,
+    slot: u32,
+    n: u32,
+}
+
+/// The runs of `vals` (`vals[k]`: the column stored at `scratch[k]`).
+fn val_runs(vals: &[usize]) -> Vec<ValRun> {
+    let mut runs: Vec<ValRun> = Vec::new();
+    for (k, &c) in vals.iter().enumerate() {
+        match runs.last_mut() {
+            Some(r) if (r.col + r.n) as usize == c => r.n += 1,
+            _ => runs.push(ValRun {
+                col: c as u32,
+                slot: k as u32,
+                n: 1,
+            }),
+        }
+    }
+    runs
+}
+
 #[derive(Debug, Clone)]
 struct Plan {
     delim: u8,
@@ -498,10 +522,10 @@ struct Plan {
     /// First scratch index of the TCP cells, and header names of the TCP group for messages.
     tcp_at: usize,
     tcp_names: String,
-    /// The fast path's columns: the timestamp's, each scratch slot's (`val_cols[k]` is
-    /// stored at `scratch[k]`) and the digital outputs'.
+    /// The fast path's columns: the timestamp's, the float cells' as runs of adjacent
+    /// columns ([`ValRun`]) and the digital outputs'.
     time_col: u32,
-    val_cols: Vec<u32>,
+    val_runs: Vec<ValRun>,
     do_col: Option<u32>,
 }
 
@@ -665,7 +689,7 @@ impl Plan {
             .unwrap_or_default();
         Ok(Plan {
             time_col: time_col as u32,
-            val_cols: vals.iter().map(|&c| c as u32).collect(),
+            val_runs: val_runs(&vals),
             do_col: do_col.map(|c| c as u32),
             delim,
             ops,
@@ -1053,22 +1077,25 @@ pub(super) fn float_cell(b: &[u8], s: usize, e: usize) -> Option<f64> {
     Some(v.copysign(SIGNS[neg as usize]))
 }
 
-/// The float cells `cols` of a line (`b`, cell starts `starts` as from [`cell_starts`], one
-/// more for the line end) into `out` (`out[k]` from column `cols[k]`), or `None` when one
-/// is not of [`float_cell`]'s shape. Out of line: the loop keeps its constants in registers.
+/// The float cells of a line (`b`, cell starts `starts` as from [`cell_starts`], one more
+/// for the line end), run by run into `out`, or `None` when one is not of [`float_cell`]'s
+/// shape. Out of line: the loop keeps its constants in registers.
 #[inline(never)]
-fn float_cells(b: &[u8], starts: &[u32], cols: &[u32], out: &mut [f64]) -> Option<()> {
-    for (slot, &c) in out.iter_mut().zip(cols) {
-        let c = c as usize;
-        let &[s, next] = starts.get(c..c + 2)? else {
-            return None;
-        };
-        let (s, e) = (s as usize, (next as usize).checked_sub(1)?);
-        #[cfg(all(target_arch = "x86_64", target_feature = "ssse3"))]
-        let v = super::decimal::float_cell(b, s, e).or_else(|| float_cell(b, s, e))?;
-        #[cfg(not(all(target_arch = "x86_64", target_feature = "ssse3")))]
-        let v = float_cell(b, s, e)?;
-        *slot = v;
+fn float_cells(b: &[u8], starts: &[u32], runs: &[ValRun], out: &mut [f64]) -> Option<()> {
+    for r in runs {
+        let (c, k, n) = (r.col as usize, r.slot as usize, r.n as usize);
+        let bounds = starts.get(c..=c + n)?;
+        let slots = out.get_mut(k..k + n)?;
+        for (slot, w) in slots.iter_mut().zip(bounds.windows(2)) {
+            // `w[1] - 1`: the cell's delimiter or the line end (a start is at least 1 past
+            // the line's beginning, so this does not wrap).
+            let (s, e) = (w[0] as usize, (w[1] as usize).wrapping_sub(1));
+            #[cfg(all(target_arch = "x86_64", target_feature = "ssse3"))]
+            let v = super::decimal::float_cell(b, s, e).or_else(|| float_cell(b, s, e))?;
+            #[cfg(not(all(target_arch = "x86_64", target_feature = "ssse3")))]
+            let v = float_cell(b, s, e)?;
+            *slot = v;
+        }
     }
     Some(())
 }
@@ -1414,7 +1441,7 @@ impl<'p> RowParser<'p> {
             }
             None => 0,
         };
-        float_cells(b, starts, &plan.val_cols, &mut self.scratch)?;
+        float_cells(b, starts, &plan.val_runs, &mut self.scratch)?;
         Some((t, dout))
     }
 
