@@ -1,4 +1,4 @@
-//! A decimal cell `-?D+.D+` of at most 16 bytes → `f64` in one 16-byte SSSE3 register: the
+//! A decimal cell `-?D*.D+` of at most 16 bytes → `f64` in one 16-byte SSSE3 register: the
 //! RTDE reader's hot path (24 such cells per row).
 //!
 //! Built only where SSSE3 is enabled at compile time (the repository's `.cargo/config.toml`
@@ -17,13 +17,12 @@ use safe_arch::{
     shuffle_av_i8z_all_m128i, sub_i8_m128i,
 };
 
-/// `pshufb` masks by cell length (0..=16; the rest of the 32 rows unused) and point position
-/// (0..16): output lane `15 - j`
+/// `pshufb` masks by cell length (0..=16) and point position (0..16): output lane `15 - j`
 /// takes the `j`-th digit from the end (the point skipped); unused lanes are zeroed (0x80).
-static GATHER: [[[u8; 16]; 16]; 32] = gather_masks();
+static GATHER: [[[u8; 16]; 16]; 17] = gather_masks();
 
-const fn gather_masks() -> [[[u8; 16]; 16]; 32] {
-    let mut t = [[[0x80u8; 16]; 16]; 32];
+const fn gather_masks() -> [[[u8; 16]; 16]; 17] {
+    let mut t = [[[0x80u8; 16]; 16]; 17];
     let mut len = 0;
     while len <= 16 {
         let mut dot = 0;
@@ -98,7 +97,7 @@ pub(super) fn float_cell(b: &[u8], s: usize, e: usize) -> Option<f64> {
     }
     // `len ≤ 16` and `dot < len - 1` were checked; the masks keep the indices visibly in
     // bounds (no check is compiled).
-    let mask = load_unaligned_m128i(&GATHER[len & 31][dot & 15]);
+    let mask = load_unaligned_m128i(&GATHER[len.min(16)][dot & 15]);
     let g = shuffle_av_i8z_all_m128i(bitandnot_m128i(minus, d), mask);
     // Digit pairs, then groups of 4, then of 8: [high 8 digits, low 8 digits, …].
     let p2 = mul_u8i8_add_horizontal_saturating_m128i(

@@ -1044,7 +1044,8 @@ fn load8_ending_at(b: &[u8], e: usize) -> Option<u64> {
 }
 
 /// Fast path of the float cell `b[s..e]` (`e`: its delimiter or the line end) of the shape
-/// `-?D{1,7}.D{1,8}`; `None` for any other shape, or when `b` ends within 8 bytes of `s`.
+/// `(D{1,7}|-D{0,6}).D{1,8}` (the sign takes one of the seven integer places); `None` for
+/// any other shape, or when `b` ends within 8 bytes of `s`.
 ///
 /// Both words are loaded from the known bounds, the integer digits from the start and the
 /// fraction from the end, so neither waits for the other to be scanned: the cells of a row
@@ -1090,6 +1091,8 @@ fn float_cells(b: &[u8], starts: &[u32], runs: &[ValRun], out: &mut [f64]) -> Op
             // `w[1] - 1`: the cell's delimiter or the line end (a start is at least 1 past
             // the line's beginning, so this does not wrap).
             let (s, e) = (w[0] as usize, (w[1] as usize).wrapping_sub(1));
+            // The SWAR path takes no cell the SSSE3 one refuses, except when fewer than 16
+            // bytes of the buffer follow the cell's start (its last line).
             #[cfg(all(target_arch = "x86_64", target_feature = "ssse3"))]
             let v = super::decimal::float_cell(b, s, e).or_else(|| float_cell(b, s, e))?;
             #[cfg(not(all(target_arch = "x86_64", target_feature = "ssse3")))]
@@ -1413,8 +1416,8 @@ impl<'p> RowParser<'p> {
     /// leaves the line to [`Self::row`] (nothing is appended here).
     ///
     /// The cell boundaries come first, from the line's delimiter bitmask; each number is then
-    /// parsed from a known start and must end exactly at its cell's end. No cell waits for the
-    /// one before it to be parsed, so the CPU overlaps them, and skipped cells cost nothing.
+    /// parsed from its cell's known bounds and must fill the cell exactly. No cell waits for
+    /// the one before it to be parsed, so the CPU overlaps them, and skipped cells cost nothing.
     #[inline(always)]
     fn fast_row(&mut self, b: &[u8], len: usize) -> Option<(i64, u32)> {
         let plan = self.plan;
@@ -2142,6 +2145,12 @@ mod tests {
                     let want = want.unwrap_or_else(|| panic!("{cell:?} taken but not std"));
                     assert_eq!(v.to_bits(), want.to_bits(), "{cell:?}");
                 }
+                // The cell with the next byte (a delimiter, `\r` or `\n`) inside it: refused.
+                assert_eq!(
+                    float_cell(text.as_bytes(), 0, cell.len() + 1),
+                    None,
+                    "{cell:?}"
+                );
             }
             // Timestamps and integers.
             let text = format!("{cell} {}", " ".repeat(40));
@@ -2397,10 +2406,15 @@ mod tests {
             }
         }
         assert!(worst < 1e-15, "series vs sin_cos: {worst:e}");
-        let below = quaternion_from_rotvec([0.0, 10f64.sqrt(), 0.0]);
-        let above = quaternion_from_rotvec([0.0, 10f64.sqrt() * (1.0 + 1e-15), 0.0]);
-        // (θ itself moves by 3·10⁻¹⁵ here.)
-        assert!((below[0] - above[0]).abs() < 4e-15 && (below[2] - above[2]).abs() < 4e-15);
+        // θ² = 10 exactly takes the series; the next vector up takes `sin_cos`.
+        let below = quaternion_from_rotvec([1.0, 3.0, 0.0]);
+        let above = quaternion_from_rotvec([1.0, f64::from_bits(3f64.to_bits() + 1), 0.0]);
+        for k in 0..4 {
+            assert!(
+                (below[k] - above[k]).abs() < 2e-15,
+                "{below:?} vs {above:?}"
+            );
+        }
         // Matrix path agrees with the rotation vector path.
         let v = [0.3, -0.2, 2.9];
         let r = crate::synth::kinematics::rotation_from_rotvec(&nalgebra::Vector3::from(v));
