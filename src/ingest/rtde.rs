@@ -894,11 +894,7 @@ fn swar8(v: u64) -> u64 {
 fn take_digits(line: &[u8], mut i: usize, mut m: u64) -> (u64, usize) {
     while let Some(Ok(chunk)) = line.get(i..i + 8).map(<[u8; 8]>::try_from) {
         let v = u64::from_le_bytes(chunk);
-        // Byte-wise "is not a digit": x = b − '0' (as xor) ≥ 10. Carries only leave bytes
-        // that are already non-digits, so the lowest flagged byte is exact.
-        let x = v ^ ZEROS;
-        let non_digit = (x.wrapping_add(0x7676_7676_7676_7676) | x) & HIGHS;
-        let n = (non_digit.trailing_zeros() / 8) as usize;
+        let n = first_non_digit(v);
         if n == 0 {
             return (m, i);
         }
@@ -985,9 +981,7 @@ fn fast_f64(line: &[u8], i: usize) -> Option<(f64, usize)> {
 /// Index (0..=8) of the first byte of `w` (lowest first) that is not an ASCII digit.
 #[inline(always)]
 fn first_non_digit(w: u64) -> usize {
-    let x = w ^ ZEROS;
-    let non_digit = (x.wrapping_add(0x7676_7676_7676_7676) | x) & HIGHS;
-    (non_digit.trailing_zeros() / 8) as usize
+    (non_digits(w).trailing_zeros() / 8) as usize
 }
 
 /// 10^k as `i64`, k ≤ 9 (nanosecond scales).
@@ -1026,7 +1020,9 @@ fn low_digits(w: u64, k: usize) -> u64 {
     eight_digits(w << (8 * (8 - k)))
 }
 
-/// Non-digit flags of `w`: bit 7 of each byte that is not an ASCII digit.
+/// Non-digit flags of `w`: bit 7 of each byte that is not an ASCII digit. Byte-wise
+/// x = b − '0' (as xor) ≥ 10; carries only leave bytes that are already non-digits, so the
+/// lowest flagged byte is exact (a flag above a non-digit may be spurious).
 #[inline(always)]
 fn non_digits(w: u64) -> u64 {
     let x = w ^ ZEROS;
@@ -1060,7 +1056,7 @@ pub(super) fn float_cell(b: &[u8], s: usize, e: usize) -> Option<f64> {
     // '-' ^ 0x1D = '0'.
     let w = w0 ^ (neg as u64 * 0x1D);
     // q: digits before the point (the sign counted as a digit); n: digits after it.
-    let q = (non_digits(w).trailing_zeros() / 8) as usize;
+    let q = first_non_digit(w);
     // Leading zeros without `lzcnt` (not in the x86-64 baseline): reverse the bytes.
     let n = (non_digits(f).swap_bytes().trailing_zeros() / 8) as usize;
     if q.wrapping_sub(1) >= 7 || (w >> (8 * q)) as u8 != b'.' || n == 0 || s + q + 1 + n != e {
