@@ -19,6 +19,7 @@ fn true_clocks(truth: &synth::Truth) -> AlignClocks {
         tracker: truth.tracker.clock,
         tracker_latency_ns: truth.tracker.latency_ns,
         robot: truth.robot.clock,
+        robot_latency_ns: truth.robot.log_latency_ns,
         camera: truth.camera.clock,
     }
 }

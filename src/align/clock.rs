@@ -52,6 +52,20 @@ pub struct ClockFitOptions {
     pub robot_output_max_delay_ns: Option<i64>,
     /// Least delay between an RGB-D capture and its host arrival, ns (§8: 4 ms).
     pub camera_min_arrival_delay_ns: i64,
+    /// Least delay between a robot sample's controller stamp and its host arrival (MCAP
+    /// `log_time`), ns (§7: 0.3 ms). Sets the robot's offset when it has no output syncs.
+    pub robot_arrival_min_delay_ns: i64,
+    /// The robot log's own latency: a row stamped `t` holds the state of `robot(t) − it`, ns
+    /// (default 0).
+    pub robot_log_latency_ns: i64,
+    /// The tracker latency assumed when no shared event separates it from the tracker
+    /// clock's offset, ns (default 0).
+    pub tracker_latency_ns: i64,
+    /// Largest span uncertainty (offset 1 σ + skew 1 σ over half the span) a build accepts
+    /// without opting in, ns (default 1 ms).
+    pub max_uncertainty_ns: i64,
+    /// The motion-based tracker–robot calibration.
+    pub motion: super::motion::MotionOptions,
     /// Modulus at which the camera's hardware timestamp wraps, ns: a fall by more than half
     /// of it is unwrapped, any other fall is an error. RealSense hardware timestamps are
     /// 32-bit µs counters (2^32 µs ≈ 71.6 min). `None`: every fall is an error.
@@ -72,11 +86,54 @@ impl Default for ClockFitOptions {
             robot_output_min_delay_ns: 600_000,
             robot_output_max_delay_ns: Some(1_800_000),
             camera_min_arrival_delay_ns: 4_000_000,
+            robot_arrival_min_delay_ns: 300_000,
+            robot_log_latency_ns: 0,
+            tracker_latency_ns: 0,
+            max_uncertainty_ns: 1_000_000,
+            motion: super::motion::MotionOptions::default(),
             camera_timestamp_modulus_ns: Some((1i64 << 32) * 1_000),
             min_pairs: 3,
             gate_mads: 5.0,
             max_step_ns: 5_000_000,
         }
+    }
+}
+
+impl ClockFitOptions {
+    /// The defaults with every `[clock]` setting of `case.toml` applied.
+    pub fn from_hints(h: &crate::ingest::case::ClockHints) -> Self {
+        let ns = |ms: f64| (ms * 1e6).round() as i64;
+        let mut o = ClockFitOptions::default();
+        if let Some(v) = h.tracker_sync_min_delay_ms {
+            o.tracker_sync_min_delay_ns = ns(v);
+        }
+        if let Some(d) = &h.robot_output_delay_ms {
+            o.robot_output_min_delay_ns = d.first().copied().map_or(0, ns);
+            o.robot_output_max_delay_ns = d.get(1).copied().map(ns);
+        }
+        if let Some(v) = h.robot_arrival_min_delay_ms {
+            o.robot_arrival_min_delay_ns = ns(v);
+        }
+        if let Some(v) = h.robot_log_latency_ms {
+            o.robot_log_latency_ns = ns(v);
+        }
+        if let Some(v) = h.camera_min_arrival_delay_ms {
+            o.camera_min_arrival_delay_ns = ns(v);
+        }
+        if let Some(v) = h.tracker_latency_ms {
+            o.tracker_latency_ns = ns(v);
+        }
+        if let Some(v) = h.max_uncertainty_ms {
+            o.max_uncertainty_ns = ns(v);
+        }
+        if let Some(v) = h.motion_search_s {
+            o.motion.search_ns = ns(v * 1e3);
+        }
+        if let Some([mm, deg]) = h.tracker_noise {
+            o.motion.translation_sigma_mm = mm;
+            o.motion.rotation_sigma_deg = deg;
+        }
+        o
     }
 }
 
@@ -97,6 +154,16 @@ pub enum Evidence {
     ArrivalTimes,
     /// Another stream's fit, because both are stamped by the same clock.
     SameClockAsRobot,
+    /// Host arrivals of the robot's samples (MCAP `log_time` against `header.stamp`): offset
+    /// and skew from their lower envelope, no output syncs.
+    RobotArrivals,
+    /// The tracker's skew (and its measurement time) from the motion-based calibration
+    /// against the robot, its offset from the console sync events: the two together
+    /// separate the tracker's latency from its clock.
+    TrackerSyncsAndMotion,
+    /// The motion-based calibration against the robot alone (separately logged streams):
+    /// the fit is the measurement time plus the assumed latency (`clock.tracker_latency_ms`).
+    Motion,
 }
 
 /// The estimator that produced a fit.
@@ -117,6 +184,9 @@ pub enum FitMethod {
     OutputEdgePosterior,
     /// Copied from another stream's fit.
     Copied,
+    /// Gauss–Newton on pose residuals (motion-based calibration), offset from the lower
+    /// envelope of the syncs against it when there are syncs.
+    PoseResiduals,
 }
 
 /// The outcome of one estimator on (device, reference) pairs.
@@ -175,6 +245,19 @@ pub struct ClockFit {
     pub device_span_ns: [i64; 2],
     /// What else the fit found (association, counter rate, fallbacks, skipped events).
     pub notes: Vec<String>,
+    /// The evidence pairs `(device, reference − min delay)` the fit was made from, for a
+    /// later stage that combines them with other evidence (not serialised).
+    #[serde(skip)]
+    pub evidence_pairs: Vec<(i64, i64)>,
+}
+
+impl ClockFit {
+    /// 1 σ of the model over its evidence: the offset's plus the skew's over half the
+    /// device span, ns.
+    pub fn span_uncertainty_ns(&self) -> f64 {
+        let half = (self.device_span_ns[1] - self.device_span_ns[0]).max(0) as f64 / 2.0;
+        self.offset_uncertainty_ns + self.skew_uncertainty_ppm * 1e-6 * half
+    }
 }
 
 impl ClockFit {
@@ -194,6 +277,7 @@ impl ClockFit {
             assumed_max_delay_ns: None,
             device_span_ns: [0, 0],
             notes: Vec::new(),
+            evidence_pairs: Vec::new(),
         }
     }
 }
@@ -205,8 +289,13 @@ pub struct ClockFits {
     pub reference: String,
     /// Options the fits were made with.
     pub options: ClockFitOptions,
-    /// One fit per stream, in the order console, tracker, robot, robot_mcap, camera.
+    /// One fit per stream, in the order console, tracker, robot, robot_mcap, camera (the
+    /// tracker last when the align stage completed it from the motion).
     pub fits: Vec<ClockFit>,
+    /// Streams with no fit from their own evidence, and why: the align stage completes the
+    /// tracker from the motion-based calibration, or refuses.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub pending: Vec<(String, String)>,
 }
 
 impl ClockFits {
@@ -945,12 +1034,16 @@ pub fn fit_clocks_with(
         ct.last().copied().unwrap_or(0),
     ];
     fits.push(console);
-    fits.push(fit_tracker(
+    let mut pending = Vec::new();
+    match fit_tracker(
         &streams.tracking,
         &streams.console,
         case.manifest.clock.tracker_frame_rate_hz,
         opts,
-    )?);
+    )? {
+        Ok(f) => fits.push(f),
+        Err(why) => pending.push(("tracker".to_string(), why)),
+    }
     let arrivals = robot_arrivals(streams);
     let robot = match &streams.robot {
         Some(r) => Some(fit_robot(r, &streams.console, "robot", &arrivals, opts)?),
@@ -975,6 +1068,7 @@ pub fn fit_clocks_with(
         reference: reference.into(),
         options: opts.clone(),
         fits,
+        pending,
     })
 }
 
@@ -1106,26 +1200,44 @@ fn check_no_step(
 /// A sync frame missing from the log (logs may keep every n-th frame) is placed from the
 /// nearest logged frame at the frame period measured from `Frame` against `Time [sec]`
 /// (checked against the nominal rate), if it is within one second of it.
+///
+/// `Ok(Err(why))`: too few sync events to fit from (separately logged streams); the align
+/// stage then fits the tracker from the motion. Inconsistent evidence is an `Err`.
 fn fit_tracker(
     log: &TrackingLog,
     console: &ConsoleLog,
     rate_hz: f64,
     opts: &ClockFitOptions,
-) -> Result<ClockFit> {
+) -> Result<std::result::Result<ClockFit, String>> {
     let path = log.source.as_path();
-    let tool = log
+    let syncs = console
+        .events
+        .iter()
+        .filter(|e| matches!(e.event, ConsoleEvent::SyncTracker { .. }))
+        .count();
+    let no_syncs = || {
+        format!(
+            "{syncs} tracker sync events in {} (at least {} needed)",
+            console.source.display(),
+            opts.min_pairs
+        )
+    };
+    let Some(tool) = log
         .tools
         .iter()
         .filter(|t| t.counter.len() == t.t_dev_ns.len())
         .max_by_key(|t| t.len())
         .filter(|t| t.len() >= 2)
-        .ok_or_else(|| {
-            Error::invalid(
-                path,
-                "tracker clock: no tool has a frame counter for every sample; the console \
-                 sync events name frames, so they cannot be placed",
-            )
-        })?;
+    else {
+        if syncs < opts.min_pairs {
+            return Ok(Err(no_syncs()));
+        }
+        return Err(Error::invalid(
+            path,
+            "tracker clock: no tool has a frame counter for every sample; the console \
+             sync events name frames, so they cannot be placed",
+        ));
+    };
     for (i, w) in tool.counter.windows(2).enumerate() {
         if w[1] <= w[0] || tool.t_dev_ns[i + 1] <= tool.t_dev_ns[i] {
             return Err(Error::at_record(
@@ -1215,15 +1327,11 @@ fn fit_tracker(
     }
     let what = format!("the tracker sync events of {}", console.source.display());
     if pairs.len() < opts.min_pairs {
-        return Err(fit_err(
-            path,
-            "tracker",
-            FitError::TooFewPairs {
-                have: pairs.len(),
-                need: opts.min_pairs,
-            },
-            &what,
-        ));
+        return Ok(Err(format!(
+            "{} ({} of them name a logged frame)",
+            no_syncs(),
+            pairs.len()
+        )));
     }
     let fit = fit_lower_envelope(&pairs, opts.gate_mads)
         .map_err(|e| fit_err(path, "tracker", e, &what))?;
@@ -1258,7 +1366,8 @@ fn fit_tracker(
             "{outside} tracker sync events name frames more than 1 s from any logged frame (not used)"
         ));
     }
-    Ok(out)
+    out.evidence_pairs = pairs;
+    Ok(Ok(out))
 }
 
 /// Console digital-output commands matched to the output edges they caused.
@@ -1429,6 +1538,26 @@ fn fit_robot(
 ) -> Result<ClockFit> {
     let path = robot.source.as_path();
     let what = format!("the robot sync events of {}", console.source.display());
+    let commands = console
+        .events
+        .iter()
+        .filter(|e| matches!(e.event, ConsoleEvent::SyncRobot { .. }))
+        .count();
+    if commands < opts.min_pairs {
+        // Separately logged: no output syncs. The host arrivals are the evidence.
+        return fit_robot_arrivals(robot, stream, arrivals, opts).map_err(|why| {
+            Error::invalid(
+                path,
+                format!(
+                    "{stream} clock: no evidence to align it: {commands} robot sync events in {} \
+                     (at least {} needed), and no host arrival times ({why}); record the console's \
+                     digital-output syncs, or the robot in an MCAP with header.stamp and log_time",
+                    console.source.display(),
+                    opts.min_pairs
+                ),
+            )
+        });
+    }
     let syncs = match_output_syncs(robot, console)
         .map_err(|m| Error::invalid(path, format!("{stream} clock: {m}")))?;
     let m = &syncs.matched;
@@ -1536,6 +1665,46 @@ fn fit_robot(
     out.assumed_max_delay_ns = dmax;
     out.device_span_ns = evidence_span;
     out.notes = notes;
+    Ok(out)
+}
+
+/// The robot clock from its host arrivals alone: the lower envelope of
+/// `(header.stamp, log_time − robot_arrival_min_delay_ns)`. `Err` says why there are none.
+fn fit_robot_arrivals(
+    robot: &RobotStream,
+    stream: &str,
+    arrivals: &std::result::Result<Vec<(i64, i64)>, String>,
+    opts: &ClockFitOptions,
+) -> std::result::Result<ClockFit, String> {
+    let arrivals = arrivals.as_ref().map_err(|e| e.clone())?;
+    if arrivals.len() < opts.min_pairs.max(3) {
+        return Err(format!("{} MCAP arrivals", arrivals.len()));
+    }
+    let d = opts.robot_arrival_min_delay_ns;
+    let pairs: Vec<(i64, i64)> = least_delayed_per_bucket(arrivals, ARRIVAL_BUCKETS)
+        .into_iter()
+        .map(|(t, a)| (t, a - d))
+        .collect();
+    let f = fit_lower_envelope(&pairs, opts.gate_mads).map_err(|e| e.to_string())?;
+    let path = robot.source.as_path();
+    check_no_step(path, stream, &pairs, opts, |p| {
+        fit_lower_envelope(p, opts.gate_mads)
+    })
+    .map_err(|e| e.to_string())?;
+    let mut out = ClockFit::new(
+        stream,
+        Evidence::RobotArrivals,
+        FitMethod::LowerEnvelope,
+        &f,
+    );
+    out.assumed_min_delay_ns = d;
+    out.device_span_ns = span(&pairs);
+    out.notes.push(format!(
+        "no robot sync events: offset and skew from the lower envelope of {} MCAP joint-state arrivals (least delayed of {} buckets), assuming a least transport delay of {:.3} ms (clock.robot_arrival_min_delay_ms)",
+        arrivals.len(),
+        ARRIVAL_BUCKETS,
+        d as f64 * 1e-6
+    ));
     Ok(out)
 }
 
@@ -2040,7 +2209,8 @@ mod tests {
     }
 
     #[test]
-    fn too_few_sync_events_is_an_error_naming_the_stream() {
+    fn too_few_sync_events_leave_the_stream_to_other_evidence() {
+        // Two tracker syncs: not enough to fit from, so the tracker is left to the motion.
         let (case, mut streams, _) = open(&fixture());
         let mut kept = 0;
         streams.console.events.retain(|e| {
@@ -2051,22 +2221,33 @@ mod tests {
                 true
             }
         });
-        let e = fit_clocks(&streams, &case).unwrap_err().to_string();
+        let fits = fit_clocks(&streams, &case).unwrap();
+        assert!(fits.get("tracker").is_none());
+        let (_, why) = &fits.pending[0];
         assert!(
-            e.contains("ndi_track.csv")
-                && e.contains("tracker clock")
-                && e.contains("2 evidence pairs, at least 3"),
-            "{e}"
+            why.contains("2 tracker sync events") && why.contains("at least 3"),
+            "{why}"
         );
-        // No robot syncs at all.
-        let (case, mut streams, _) = open(&fixture());
+        // No robot syncs: the MCAP arrivals place the robot clock.
+        let (case, mut streams, truth) = open(&fixture());
         streams
             .console
             .events
             .retain(|e| !matches!(e.event, ConsoleEvent::SyncRobot { .. }));
+        let fits = fit_clocks(&streams, &case).unwrap();
+        let r = fits.get("robot").unwrap();
+        assert_eq!(r.evidence, Evidence::RobotArrivals);
+        let mid = r.device_span_ns[0] / 2 + r.device_span_ns[1] / 2;
+        let (de, _) = errors(&r.model, &truth.robot.clock, mid);
+        assert!(de.abs() < 500_000, "{de}");
+        // Neither syncs nor arrivals: refused, naming the stream and the missing evidence.
+        streams.robot_mcap = None;
         let e = fit_clocks(&streams, &case).unwrap_err().to_string();
         assert!(
-            e.contains("rtde.csv") && e.contains("robot clock") && e.contains("at least 3"),
+            e.contains("rtde.csv")
+                && e.contains("robot clock: no evidence")
+                && e.contains("0 robot sync events")
+                && e.contains("no MCAP robot log"),
             "{e}"
         );
     }

@@ -221,7 +221,10 @@ pub fn estimate_latency(
         Ok((curve, a, b))
     };
     let motion_deg = tracker_speed.total_deg;
-    let (coarse, _, _) = search(10_000_000, 0, options.search_ns)?;
+    // Coarse steps of a hundredth of the search (at least 10 ms), then 10 ms, then 1 ms: a
+    // search over seconds costs about as much as one over half a second.
+    let coarse_step = (options.search_ns / 100).max(10_000_000);
+    let (coarse, _, _) = search(coarse_step, 0, options.search_ns)?;
     if motion_deg < options.min_motion_deg {
         return Err(format!(
             "too little motion to estimate the latency: the end-effector turns {motion_deg:.1}° in total (at least {}° needed)",
@@ -234,7 +237,11 @@ pub fn estimate_latency(
             .filter(|p| p.1.is_finite())
             .max_by(|x, y| x.1.total_cmp(&y.1))
     };
-    let (coarse_lag, _) = best(&coarse).ok_or("no overlap at any lag")?;
+    let (mut coarse_lag, _) = best(&coarse).ok_or("no overlap at any lag")?;
+    if coarse_step > 10_000_000 {
+        let (mid, _, _) = search(10_000_000, coarse_lag, 2 * coarse_step)?;
+        coarse_lag = best(&mid).ok_or("no overlap at any lag")?.0;
+    }
     let (fine, a, b) = search(1_000_000, coarse_lag, 15_000_000)?;
     let (mut lag, peak) = best(&fine).ok_or("no overlap at any fine lag")?;
     if peak < options.min_correlation {

@@ -27,6 +27,9 @@ pub struct AlignClocks {
     pub tracker_latency_ns: i64,
     /// Robot controller clock → reference.
     pub robot: ClockModel,
+    /// A robot row stamped `t` holds the state of `robot(t) − robot_latency_ns` (the log's
+    /// own latency, `clock.robot_log_latency_ms`).
+    pub robot_latency_ns: i64,
     /// Camera hardware clock → reference.
     pub camera: ClockModel,
 }
@@ -40,6 +43,9 @@ pub struct AlignOptions {
     pub tracker: InterpolationLimits,
     /// Largest gap between two robot samples that is interpolated, ns (default 50 ms).
     pub robot_max_gap_ns: i64,
+    /// Build although a clock fit's uncertainty exceeds `clock.max_uncertainty_ms`; the
+    /// opt-in is recorded in the provenance and flagged by the QA report.
+    pub accept_uncertain_clocks: bool,
 }
 
 impl Default for AlignOptions {
@@ -48,6 +54,7 @@ impl Default for AlignOptions {
             step_ns: 25_000_000,
             tracker: InterpolationLimits::default(),
             robot_max_gap_ns: 50_000_000,
+            accept_uncertain_clocks: false,
         }
     }
 }
@@ -350,7 +357,7 @@ pub fn build_timeline(
     let robot_t: Vec<i64> = robot
         .t_dev_ns
         .iter()
-        .map(|&t| clocks.robot.to_reference(t))
+        .map(|&t| clocks.robot.to_reference(t) - clocks.robot_latency_ns)
         .collect();
     check_monotonic("robot", &robot.source, &robot_t)?;
     let mut spans = Vec::new();
@@ -442,7 +449,7 @@ pub fn build_timeline(
             .map(|f| clocks.camera.to_reference(f.t_dev_ns))
             .collect();
         check_monotonic("rgbd", &index.source, &t)?;
-        let half = (case.manifest.clock.camera_period_ms * 1e6 / 2.0).round() as i64;
+        let half = case.manifest.clock.camera_period_ns().unwrap_or(0) / 2;
         for k in 0..grid.len {
             if let Some((i, age)) = nearest_within(&t, grid.t(k), half) {
                 rgbd_frame[k] = Some(i as u32);

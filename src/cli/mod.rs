@@ -48,6 +48,25 @@ pub enum Command {
         /// for the QA report and curation; ground_truth/bad_occlusion.json).
         #[arg(long)]
         bad_occlusion: bool,
+        /// Shared clock evidence: `polled` (console sync events for tracker and robot) or
+        /// `separate` (separately logged streams, no sync event).
+        #[arg(long, value_enum, default_value_t = synth::EvidenceProfile::Polled)]
+        evidence: synth::EvidenceProfile,
+        /// The robot log's own latency, ms (a row holds the state this long before its stamp).
+        #[arg(long, default_value_t = 0.0)]
+        robot_log_latency_ms: f64,
+        /// Largest |skew| of every device clock, ppm (default: 40 tracker, 30 robot, 60 camera).
+        #[arg(long)]
+        max_skew_ppm: Option<f64>,
+        /// Saw pace against the profile's.
+        #[arg(long, value_enum, default_value_t = synth::MotionPace::Normal)]
+        pace: synth::MotionPace,
+        /// Tracker noise `MM,DEG` (default 0.1,0.03).
+        #[arg(long, value_delimiter = ',', num_args = 2)]
+        tracker_noise: Option<Vec<f64>>,
+        /// Write only the streams: no CT, MR or RGB-D (for clock sweeps; cannot be built).
+        #[arg(long)]
+        streams_only: bool,
         /// Replace the output folder if it exists.
         #[arg(long)]
         force: bool,
@@ -254,6 +273,12 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             profile,
             noise_free,
             bad_occlusion,
+            evidence,
+            robot_log_latency_ms,
+            max_skew_ppm,
+            pace,
+            tracker_noise,
+            streams_only,
             force,
         } => {
             if force && out.exists() {
@@ -265,6 +290,14 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
                 seed,
                 noise: !noise_free,
                 bad_occlusion,
+                timing: synth::Timing {
+                    evidence,
+                    robot_log_latency_ns: (robot_log_latency_ms * 1e6).round() as i64,
+                    max_skew_ppm,
+                    pace,
+                    tracker_noise: tracker_noise.map(|v| [v[0], v[1]]),
+                },
+                streams_only,
             };
             let start = Instant::now();
             let report = synth::generate(&out, &opts)?;
@@ -559,6 +592,10 @@ pub struct DatasetArgs {
     /// QA thresholds of the curation rules (TOML; docs/report.md §Curation).
     #[arg(long)]
     curation: Option<PathBuf>,
+    /// Build a case although a clock fit is more uncertain than its case.toml
+    /// `clock.max_uncertainty_ms` (default 1 ms); recorded in manifest.json and flagged.
+    #[arg(long)]
+    accept_uncertain_clocks: bool,
     /// Count sample and pack tokens with this Hugging Face tokenizer.json (default: the
     /// documented estimate, docs/tokens.md §Samples).
     #[arg(long)]
@@ -592,6 +629,7 @@ impl DatasetArgs {
             o.splits = crate::export::splits::SplitConfig::read(s)?;
         }
         o.exclude_failing = self.exclude_failing;
+        o.accept_uncertain_clocks = self.accept_uncertain_clocks;
         if let Some(c) = &self.curation {
             o.curation = crate::export::curation::CurationConfig::read(c)?;
         }
@@ -859,6 +897,20 @@ fn bench(dir: &std::path::Path, repeat: usize) -> anyhow::Result<()> {
         &Default::default(),
     )?;
     let options = crate::align::timeline::AlignOptions::default();
+    let clock_options = crate::align::clock::ClockFitOptions::from_hints(&m.clock);
+    let mut best_clocks = f64::INFINITY;
+    let mut motion_samples = 0;
+    for _ in 0..repeat.max(1) {
+        let t = Instant::now();
+        let (_, _, motion) =
+            crate::align::run::fit_case_clocks(&case, &streams, &reg, &clock_options)?;
+        best_clocks = best_clocks.min(t.elapsed().as_secs_f64());
+        motion_samples = motion.samples;
+    }
+    println!(
+        "{:<28} {motion_samples:>8} pose residuals, {:>7.3} s (clock fits + motion calibration + latency)",
+        "align: clocks", best_clocks
+    );
     let (mut best_fit, mut best_all) = (f64::INFINITY, f64::INFINITY);
     let mut rows = 0;
     for _ in 0..repeat.max(1) {

@@ -158,6 +158,10 @@ pub struct DatasetSettings {
     /// Whether flagged samples were dropped.
     #[serde(default)]
     pub exclude_failing: bool,
+    /// Whether cases were built although a clock fit was over `clock.max_uncertainty_ms`
+    /// (`--accept-uncertain-clocks`; each such case's flags name the fit).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub accept_uncertain_clocks: bool,
 }
 
 /// `manifest.json`.
@@ -346,6 +350,15 @@ pub struct PreparedCase {
 /// aligned. Stage times are wall-clock intervals that sum to the elapsed time: a stage runs
 /// from the end of the one before to the end of its last task.
 pub fn prepare_case(case_dir: &Path, times: &mut StageTimes) -> Result<PreparedCase> {
+    prepare_case_with(case_dir, times, &Default::default())
+}
+
+/// [`prepare_case`] with the align stage's options.
+pub fn prepare_case_with(
+    case_dir: &Path,
+    times: &mut StageTimes,
+    align: &crate::align::timeline::AlignOptions,
+) -> Result<PreparedCase> {
     use crate::tokenize::run::{case_depth, case_pit, tokenize_case_with};
     let t0 = Instant::now();
     let case = Case::open(case_dir)?;
@@ -375,7 +388,7 @@ pub fn prepare_case(case_dir: &Path, times: &mut StageTimes) -> Result<PreparedC
                         &streams,
                         &plan,
                         &registration,
-                        &Default::default(),
+                        align,
                     )?;
                     Ok((a, Instant::now()))
                 },
@@ -432,6 +445,9 @@ pub struct BuildOptions {
     /// every case re-reads and re-merges every case, O(cases²)). A commit that does not merge
     /// clears them, so the manifest never holds statistics that leave out one of its cases.
     pub merge_stats: bool,
+    /// Build although a clock fit is over `clock.max_uncertainty_ms` (recorded in the
+    /// manifest's settings and flagged per case).
+    pub accept_uncertain_clocks: bool,
 }
 
 impl Default for BuildOptions {
@@ -445,6 +461,7 @@ impl Default for BuildOptions {
             tokens: Default::default(),
             curation: Default::default(),
             merge_stats: true,
+            accept_uncertain_clocks: false,
         }
     }
 }
@@ -475,6 +492,7 @@ impl BuildOptions {
             .to_hex()[..16]
                 .to_string(),
             exclude_failing: self.exclude_failing,
+            accept_uncertain_clocks: self.accept_uncertain_clocks,
         }
     }
 }
@@ -495,7 +513,11 @@ pub fn build_case_with(
     if dataset.exists() {
         sweep_temporaries(dataset)?;
     }
-    let prepared = prepare_case(case_dir, &mut times)?;
+    let align = crate::align::timeline::AlignOptions {
+        accept_uncertain_clocks: options.accept_uncertain_clocks,
+        ..Default::default()
+    };
+    let prepared = prepare_case_with(case_dir, &mut times, &align)?;
     // QA (issue 8): curation flags for the case record, series for the report.
     let flags = super::curation::evaluate(&prepared, &options.curation);
     let series = super::series::case_series(&prepared);

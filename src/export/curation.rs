@@ -13,8 +13,10 @@
 //! | `cut_tracking_gap` | steps | a run of steps in one CUT where the blade cannot be measured against the plane (saw or bone marker invalid), ms |
 //! | `cut_tracking_dropout` | case | steps of all CUTs with the saw or the cut bone's marker invalid, % |
 //! | `clock_residual` | case | a stream's clock-fit residual RMS, ms |
-//! | `latency_correlation` | case | peak correlation of the tracker–robot latency estimate |
-//! | `latency_uncertainty` | case | uncertainty of the latency estimate, ms |
+//! | `latency_correlation` | case | peak of the angular-speed correlation seeding the tracker–robot calibration |
+//! | `latency_uncertainty` | case | uncertainty of the tracker latency (measurement time without syncs), ms |
+//! | `calibration_mm`, `calibration_deg` | case | correction the motion finds for a given `robot_base_from_tracker` or `blade_from_ee_marker` |
+//! | `clock_uncertainty_accepted` | case | a clock fit's span uncertainty over `clock.max_uncertainty_ms`, built with `--accept-uncertain-clocks`, ms |
 //! | `step_out_of_range` | steps | a run of steps whose TAST block has more `<OOR>` tokens than allowed (the run's largest count) |
 //! | `action_out_of_range` | steps | an action with a parameter outside the registry (its step) |
 //! | `case_out_of_range` | case | `<OOR>` values and unfit actions of the whole case |
@@ -46,6 +48,11 @@ pub struct CurationConfig {
     pub max_oor_tokens_per_step: u32,
     /// Largest number of `<OOR>` values and unfit actions in one case.
     pub max_oor_per_case: u64,
+    /// Largest correction of a given calibration (`robot_base_from_tracker`,
+    /// `blade_from_ee_marker`) the motion-based calibration finds, mm.
+    pub max_calibration_error_mm: f64,
+    /// The same, degrees.
+    pub max_calibration_error_deg: f64,
 }
 
 impl Default for CurationConfig {
@@ -54,10 +61,12 @@ impl Default for CurationConfig {
             max_cut_tracking_gap_ms: 200.0,
             max_cut_dropout_pct: 50.0,
             max_clock_residual_rms_ms: 10.0,
-            min_latency_correlation: 0.9,
-            max_latency_uncertainty_ms: 5.0,
+            min_latency_correlation: 0.5,
+            max_latency_uncertainty_ms: 1.0,
             max_oor_tokens_per_step: 0,
             max_oor_per_case: 100,
+            max_calibration_error_mm: 1.0,
+            max_calibration_error_deg: 0.5,
         }
     }
 }
@@ -75,14 +84,21 @@ max_cut_dropout_pct = 50.0
 # Largest clock-fit residual RMS of any stream, ms. Flags the whole case. Robot
 # output-edge residuals include the controller period (~5 ms RMS at 125 Hz).
 max_clock_residual_rms_ms = 10.0
-# Smallest peak correlation of the tracker-robot latency estimate. Flags the whole case.
-min_latency_correlation = 0.9
-# Largest uncertainty of the latency estimate, ms. Flags the whole case.
-max_latency_uncertainty_ms = 5.0
+# Smallest peak of the angular-speed correlation that seeds the motion-based
+# tracker-robot calibration. Flags the whole case.
+min_latency_correlation = 0.5
+# Largest uncertainty of the tracker latency (or, without sync events, of the tracker's
+# measurement time), ms. Flags the whole case.
+max_latency_uncertainty_ms = 1.0
 # Largest number of <OOR> tokens in one TAST block. Flags runs of steps above it.
 max_oor_tokens_per_step = 0
 # Largest number of <OOR> values (PIT, TAST) and unfit actions in one case.
 max_oor_per_case = 100
+# Largest correction the motion-based calibration finds for a given calibration
+# (robot_base_from_tracker, blade_from_ee_marker), mm at the workspace centre or the
+# blade origin, and degrees. Flags the whole case with the measured residual.
+max_calibration_error_mm = 1.0
+max_calibration_error_deg = 0.5
 "#;
 
 impl CurationConfig {
@@ -276,6 +292,58 @@ pub fn evaluate(p: &PreparedCase, config: &CurationConfig) -> Vec<Flag> {
             "ms",
             "tracker",
         ));
+    }
+
+    // The given calibrations against the motion, and clocks accepted although uncertain.
+    if let Some(c) = &p.aligned.provenance.motion.check {
+        for (subject, mm, deg) in [
+            (
+                "robot_base_from_tracker",
+                c.base_correction_mm,
+                c.base_correction_deg,
+            ),
+            (
+                "blade_from_ee_marker",
+                c.tool_correction_mm,
+                c.tool_correction_deg,
+            ),
+        ] {
+            if mm > config.max_calibration_error_mm {
+                case_flags.push(flag(
+                    "calibration_mm",
+                    Scope::Case,
+                    mm,
+                    config.max_calibration_error_mm,
+                    "mm",
+                    subject,
+                ));
+            }
+            if deg > config.max_calibration_error_deg {
+                case_flags.push(flag(
+                    "calibration_deg",
+                    Scope::Case,
+                    deg,
+                    config.max_calibration_error_deg,
+                    "°",
+                    subject,
+                ));
+            }
+        }
+    }
+    let clocks = &p.aligned.provenance.clocks;
+    for f in &clocks.fits {
+        let u_ms = f.span_uncertainty_ns() * 1e-6;
+        let max_ms = clocks.options.max_uncertainty_ns as f64 * 1e-6;
+        if u_ms > max_ms {
+            case_flags.push(flag(
+                "clock_uncertainty_accepted",
+                Scope::Case,
+                u_ms,
+                max_ms,
+                "ms",
+                &f.stream,
+            ));
+        }
     }
 
     // Tracking during the cuts.

@@ -224,7 +224,7 @@ pub fn case_series(p: &PreparedCase) -> CaseSeries {
             .iter()
             .map(|f| camera.to_reference(f.t_dev_ns))
             .collect();
-        let period = (p.case.manifest.clock.camera_period_ms * 1e6).round() as i64;
+        let period = p.case.manifest.clock.camera_period_ns().unwrap_or(0);
         let mut dropped = Vec::new();
         for g in &index.dropped {
             // The frame before the gap, then one period per missing counter.

@@ -101,7 +101,9 @@ pub struct ToolRoles {
     pub tibia: String,
 }
 
-/// Clock hints: which stream is the reference and what rates devices claim.
+/// Clock hints and device timing properties: which stream is the reference, the rates
+/// devices claim, and the delays the clock fits assume. Every delay has a documented default
+/// (docs/case-format.md §2), so a case states only what differs from it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ClockHints {
@@ -111,8 +113,165 @@ pub struct ClockHints {
     pub tracker_frame_rate_hz: f64,
     /// Robot controller cycle rate (125 Hz CB3, 500 Hz e-Series).
     pub robot_rate_hz: f64,
-    /// Nominal RGB-D capture period.
-    pub camera_period_ms: f64,
+    /// Nominal RGB-D capture period; needed only with `files.rgbd`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera_period_ms: Option<f64>,
+    /// Least delay between a tracker frame's `Time [sec]` and the console logging its `sync`
+    /// event, ms (default 0.4).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tracker_sync_min_delay_ms: Option<f64>,
+    /// Delay range `[min, max]` between a console digital-output command and the controller
+    /// applying it, ms (default `[0.6, 1.8]`); `[min]` alone when the maximum is unknown.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robot_output_delay_ms: Option<Vec<f64>>,
+    /// Least delay between a robot sample's controller stamp and its host arrival
+    /// (`log_time` of an MCAP message), ms (default 0.3).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robot_arrival_min_delay_ms: Option<f64>,
+    /// The robot log's own latency: a row stamped `t` holds the state of `t − latency`, ms
+    /// (default 0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robot_log_latency_ms: Option<f64>,
+    /// Least delay between an RGB-D capture and its host arrival, ms (default 4).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera_min_arrival_delay_ms: Option<f64>,
+    /// The tracker's latency assumed when no shared event separates it from the tracker
+    /// clock's offset (separately logged streams), ms (default 0: the fitted tracker clock
+    /// then is the measurement time).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tracker_latency_ms: Option<f64>,
+    /// Largest offset between the tracker's and the robot's clocks searched by the
+    /// motion-based calibration, s (default 10).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub motion_search_s: Option<f64>,
+    /// Tracker noise assumed by the motion-based calibration `[mm, degrees]` (default
+    /// `[0.15, 0.05]`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tracker_noise: Option<[f64; 2]>,
+    /// Largest clock uncertainty a build accepts without `--accept-uncertain-clocks`, ms
+    /// (default 1): the offset's 1 σ plus the skew's over half the stream's span.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_uncertainty_ms: Option<f64>,
+}
+
+impl ClockHints {
+    /// Hints with a reference and the two nominal rates; every delay at its default.
+    pub fn new(reference: &str, tracker_frame_rate_hz: f64, robot_rate_hz: f64) -> Self {
+        ClockHints {
+            reference: reference.into(),
+            tracker_frame_rate_hz,
+            robot_rate_hz,
+            camera_period_ms: None,
+            tracker_sync_min_delay_ms: None,
+            robot_output_delay_ms: None,
+            robot_arrival_min_delay_ms: None,
+            robot_log_latency_ms: None,
+            camera_min_arrival_delay_ms: None,
+            tracker_latency_ms: None,
+            motion_search_s: None,
+            tracker_noise: None,
+            max_uncertainty_ms: None,
+        }
+    }
+
+    /// Checks every rate and delay: finite, in its physical range.
+    fn validate(&self, path: &Path, has_camera: bool) -> Result<()> {
+        let bad = |key: &str, v: f64, want: &str| {
+            Err(Error::invalid(
+                path,
+                format!("clock.{key} = {v} must be {want}"),
+            ))
+        };
+        for (key, v, max) in [
+            (
+                "tracker_frame_rate_hz",
+                self.tracker_frame_rate_hz,
+                10_000.0,
+            ),
+            ("robot_rate_hz", self.robot_rate_hz, 100_000.0),
+        ] {
+            if !(v.is_finite() && v > 0.0 && v <= max) {
+                return bad(key, v, &format!("positive and at most {max}"));
+            }
+        }
+        match self.camera_period_ms {
+            Some(v) if !(v.is_finite() && v > 0.0 && v <= 60_000.0) => {
+                return bad("camera_period_ms", v, "positive and at most 60000");
+            }
+            None if has_camera => {
+                return Err(Error::invalid(
+                    path,
+                    "clock.camera_period_ms is missing: a case with files.rgbd needs the nominal \
+                     RGB-D capture period",
+                ));
+            }
+            _ => {}
+        }
+        let delays = [
+            ("tracker_sync_min_delay_ms", self.tracker_sync_min_delay_ms),
+            (
+                "robot_arrival_min_delay_ms",
+                self.robot_arrival_min_delay_ms,
+            ),
+            ("robot_log_latency_ms", self.robot_log_latency_ms),
+            (
+                "camera_min_arrival_delay_ms",
+                self.camera_min_arrival_delay_ms,
+            ),
+            ("tracker_latency_ms", self.tracker_latency_ms),
+        ];
+        for (key, v) in delays {
+            if let Some(v) = v
+                && !(v.is_finite() && (-1000.0..=1000.0).contains(&v))
+            {
+                return bad(key, v, "a delay within ±1000 ms");
+            }
+        }
+        if let Some(d) = &self.robot_output_delay_ms {
+            let ok = matches!(d.len(), 1 | 2)
+                && d.iter()
+                    .all(|v| v.is_finite() && (0.0..=1000.0).contains(v))
+                && (d.len() == 1 || d[0] <= d[1]);
+            if !ok {
+                return Err(Error::invalid(
+                    path,
+                    format!(
+                        "clock.robot_output_delay_ms = {d:?} must be [min] or [min, max] in ms, \
+                         0 ≤ min ≤ max ≤ 1000"
+                    ),
+                ));
+            }
+        }
+        for (key, v, lo, hi) in [
+            ("motion_search_s", self.motion_search_s, 0.2, 3600.0),
+            ("max_uncertainty_ms", self.max_uncertainty_ms, 0.0, 1e6),
+        ] {
+            if let Some(v) = v
+                && !(v.is_finite() && v > lo && v <= hi)
+            {
+                return bad(key, v, &format!("in ({lo}, {hi}]"));
+            }
+        }
+        if let Some([mm, deg]) = self.tracker_noise
+            && !(mm.is_finite()
+                && deg.is_finite()
+                && mm > 0.0
+                && deg > 0.0
+                && mm < 100.0
+                && deg < 45.0)
+        {
+            return Err(Error::invalid(
+                path,
+                format!("clock.tracker_noise = [{mm}, {deg}] must be [mm, degrees], both positive"),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Nominal RGB-D capture period, ns (`None` without `camera_period_ms`).
+    pub fn camera_period_ns(&self) -> Option<i64> {
+        self.camera_period_ms.map(|ms| (ms * 1e6).round() as i64)
+    }
 }
 
 /// The robot and its log format.
@@ -222,20 +381,7 @@ impl CaseManifest {
                 "tools: each role needs a different tool name",
             ));
         }
-        let c = &self.clock;
-        for (key, v) in [
-            ("tracker_frame_rate_hz", c.tracker_frame_rate_hz),
-            ("robot_rate_hz", c.robot_rate_hz),
-            ("camera_period_ms", c.camera_period_ms),
-        ] {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(Error::invalid(
-                    path,
-                    format!("clock.{key} = {v} must be positive"),
-                ));
-            }
-        }
-        Ok(())
+        self.clock.validate(path, self.files.rgbd.is_some())
     }
 
     /// Absolute path of a file-map entry.

@@ -171,6 +171,63 @@ pub struct SynthOptions {
     /// curation rules to find.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub bad_occlusion: bool,
+    /// The clock evidence and device timing the recording carries (default: today's polled
+    /// tracker and robot sync line).
+    #[serde(default, skip_serializing_if = "Timing::is_default")]
+    pub timing: Timing,
+    /// Write only the streams (tracking, robot, console, plan, registration): no CT, MR or
+    /// RGB-D. For clock and alignment sweeps over many seeds; such a case cannot be built.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub streams_only: bool,
+}
+
+/// Which shared clock evidence a recording carries.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum EvidenceProfile {
+    /// The console polls the tracker (`sync` events naming frames) and toggles the robot's
+    /// digital output: shared events for both.
+    #[default]
+    Polled,
+    /// NDI Track, the robot recorder and the camera driver log separately: no sync event at
+    /// all. The robot's host arrivals (MCAP `log_time`) and the motion are the only evidence.
+    Separate,
+}
+
+/// Pace of the saw's motion against the profile's.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum MotionPace {
+    /// The profile's pacing.
+    #[default]
+    Normal,
+    /// Everything twice as long, the feed half as fast.
+    Slow,
+    /// Everything 2.5 times as fast.
+    Fast,
+}
+
+/// Device timing of a synthetic recording (all defaults: today's generator).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Timing {
+    /// Shared clock evidence.
+    pub evidence: EvidenceProfile,
+    /// The robot log's own latency: a row stamped `t` holds the state of `t − latency`, ns.
+    pub robot_log_latency_ns: i64,
+    /// Largest |skew| of the tracker, robot and camera clocks, ppm (`None`: 40, 30, 60).
+    pub max_skew_ppm: Option<f64>,
+    /// Saw pace.
+    pub pace: MotionPace,
+    /// Tracker noise of a noisy case `[mm, degrees]` (`None`: 0.1 mm, 0.03°).
+    pub tracker_noise: Option<[f64; 2]>,
+}
+
+impl Timing {
+    /// True for today's generator (nothing to record in truth.json).
+    pub fn is_default(&self) -> bool {
+        *self == Timing::default()
+    }
 }
 
 /// Length of the femur-marker occlusion [`SynthOptions::bad_occlusion`] injects, s.
@@ -199,6 +256,8 @@ impl SynthOptions {
             seed,
             noise: true,
             bad_occlusion: false,
+            timing: Timing::default(),
+            streams_only: false,
         }
     }
 }
@@ -398,7 +457,19 @@ pub fn generate(out: &Path, opts: &SynthOptions) -> Result<SynthReport> {
 
 fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
     let seed = opts.seed;
-    let params = opts.profile.params();
+    let mut params = opts.profile.params();
+    let pace = |p: &mut Pacing, k: f64| {
+        p.move_s *= k;
+        p.align_s *= k;
+        p.retract_s *= k;
+        p.feed_mm_s /= k;
+    };
+    match opts.timing.pace {
+        MotionPace::Normal => {}
+        MotionPace::Slow => pace(&mut params.pacing, 2.0),
+        MotionPace::Fast => pace(&mut params.pacing, 0.4),
+    }
+    let skew_of = |default: f64| opts.timing.max_skew_ppm.unwrap_or(default);
     mkdirs(
         dir,
         &[
@@ -482,7 +553,7 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
     let tracker_clock = ClockModel {
         device_epoch_ns: reference_start_ns - tracker_offset_ns,
         reference_epoch_ns: reference_start_ns,
-        skew_ppm: crng.random_range(-40.0..40.0),
+        skew_ppm: crng.random_range(-skew_of(40.0)..skew_of(40.0)),
     };
     let epoch_frame = crng.random_range(100_000u64..900_000);
     let pre_frames = 48u64;
@@ -499,10 +570,11 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
     let robot_clock = ClockModel {
         device_epoch_ns: robot_epoch,
         reference_epoch_ns: reference_start_ns,
-        skew_ppm: crng.random_range(-30.0..30.0),
+        skew_ppm: crng.random_range(-skew_of(30.0)..skew_of(30.0)),
     };
     let robot_pre_ns = 400_000_000;
     let robot_truth = RobotTruth {
+        log_latency_ns: opts.timing.robot_log_latency_ns,
         clock: robot_clock,
         period_ns: robot_period_ns,
         first_device_ns: robot_epoch - robot_pre_ns,
@@ -513,7 +585,7 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
     let camera_clock = ClockModel {
         device_epoch_ns: cam_epoch,
         reference_epoch_ns: reference_start_ns,
-        skew_ppm: crng.random_range(-60.0..60.0),
+        skew_ppm: crng.random_range(-skew_of(60.0)..skew_of(60.0)),
     };
     let captured = ((duration_ns - 200_000_000) / cam_period_ns).max(1) as u64;
     let first_counter = crng.random_range(1_000u64..50_000);
@@ -574,21 +646,22 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
             .map(|t| t.name.clone())
             .unwrap_or_default()
     };
+    let images = !opts.streams_only;
     let manifest = CaseManifest {
         format_version: CASE_FORMAT_VERSION,
         case_id: case_id.clone(),
         subject: None,
         knee_side: side,
         files: FileMap {
-            ct_dicom: Some(layout::CT_DICOM.into()),
-            ct_nifti: Some(layout::CT_NIFTI.into()),
-            mr_nifti: Some(layout::MR_NIFTI.into()),
+            ct_dicom: images.then(|| layout::CT_DICOM.into()),
+            ct_nifti: images.then(|| layout::CT_NIFTI.into()),
+            mr_nifti: images.then(|| layout::MR_NIFTI.into()),
             plan: layout::PLAN.into(),
             registration: layout::REGISTRATION.into(),
             tracking: layout::TRACKING.into(),
             robot_csv: Some(layout::ROBOT_CSV.into()),
             robot_mcap: Some(layout::ROBOT_MCAP.into()),
-            rgbd: Some(layout::RGBD.into()),
+            rgbd: images.then(|| layout::RGBD.into()),
             console: layout::CONSOLE.into(),
         },
         tools: ToolRoles {
@@ -597,10 +670,10 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
             tibia: tool_name(scenario::ToolRole::Tibia),
         },
         clock: ClockHints {
-            reference: "console".into(),
-            tracker_frame_rate_hz: 60.0,
-            robot_rate_hz: params.robot_rate_hz,
-            camera_period_ms: params.camera_period_ms,
+            camera_period_ms: (!opts.streams_only).then_some(params.camera_period_ms),
+            robot_log_latency_ms: (opts.timing.robot_log_latency_ns != 0)
+                .then_some(opts.timing.robot_log_latency_ns as f64 * 1e-6),
+            ..ClockHints::new("console", 60.0, params.robot_rate_hz)
         },
         robot: RobotInfo {
             model: "UR5e".into(),
@@ -621,28 +694,31 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
 
     // --- Imaging ------------------------------------------------------------------------
     let ct_geom = imaging::ct_geometry(params.ct_dims, params.ct_spacing_mm, knee_ct);
-    let stored = imaging::ct_stored(&anatomy, &ct_geom, sub_seed(seed, "ct-noise"), opts.noise);
     let identity = dicom_write::DicomIdentity::synthetic(sub_seed(seed, "identity"));
-    let ct_slices = imaging::write_ct(
-        &dir.join(layout::CT_DICOM),
-        &dir.join(layout::CT_NIFTI),
-        &ct_geom,
-        &stored,
-        &identity,
-        sub_seed(seed, "dicom"),
-    )?;
-    drop(stored);
     let mr_centre = ct_from_mr.inverse() * knee_ct;
     let mr_geom = imaging::mr_geometry(params.mr_dims, params.mr_spacing_mm, mr_centre);
-    let mr = imaging::mr_values(
-        &anatomy,
-        &mr_geom,
-        &ct_from_mr,
-        sub_seed(seed, "mr-noise"),
-        opts.noise,
-    );
-    imaging::write_mr(&dir.join(layout::MR_NIFTI), &mr_geom, &mr)?;
-    drop(mr);
+    let mut ct_slices = 0;
+    if !opts.streams_only {
+        let stored = imaging::ct_stored(&anatomy, &ct_geom, sub_seed(seed, "ct-noise"), opts.noise);
+        ct_slices = imaging::write_ct(
+            &dir.join(layout::CT_DICOM),
+            &dir.join(layout::CT_NIFTI),
+            &ct_geom,
+            &stored,
+            &identity,
+            sub_seed(seed, "dicom"),
+        )?;
+        drop(stored);
+        let mr = imaging::mr_values(
+            &anatomy,
+            &mr_geom,
+            &ct_from_mr,
+            sub_seed(seed, "mr-noise"),
+            opts.noise,
+        );
+        imaging::write_mr(&dir.join(layout::MR_NIFTI), &mr_geom, &mr)?;
+        drop(mr);
+    }
 
     // --- Tracking -----------------------------------------------------------------------
     let third_cut = scenario
@@ -690,9 +766,10 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
     } else {
         None
     };
+    let [noise_mm, noise_deg] = opts.timing.tracker_noise.unwrap_or([0.1, 0.03]);
     let noise = opts.noise.then_some(TrackingNoise {
-        translation_mm: 0.1,
-        rotation_deg: 0.03,
+        translation_mm: noise_mm,
+        rotation_deg: noise_deg,
         marker_mm: 0.08,
     });
     let truth_csv = tracking::write_ndi_csv(
@@ -719,7 +796,8 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
     let tracker_end = tracker
         .clock
         .to_reference(tracker.device_ns(tracker.frames[1]));
-    while t < tracker_end - NS_PER_S / 2 {
+    let polled = opts.timing.evidence == EvidenceProfile::Polled;
+    while polled && t < tracker_end - NS_PER_S / 2 {
         // The frame whose timestamp is just before t, announced when it arrives.
         let dev = tracker.clock.to_device(t);
         let f = tracker.epoch_frame as i64
@@ -737,7 +815,7 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
     let mut robot_syncs = Vec::new();
     let mut value = 0u8;
     let mut t = reference_start_ns + NS_PER_S / 4;
-    while t < reference_start_ns + duration_ns {
+    while polled && t < reference_start_ns + duration_ns {
         value ^= 1;
         let s = DoSync {
             command_ref_ns: t,
@@ -884,20 +962,24 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
         depth_scale: 0.001,
         device: "Intel RealSense D435 (depth aligned to color)".into(),
     };
-    write_json(&dir.join(layout::RGBD).join("intrinsics.json"), &calib)?;
     let scene = Scene {
         anatomy: &anatomy,
         scenario: &scenario,
         intrinsics: &k,
     };
-    let rgbd_frames = rgbd::write_rgbd(
-        &dir.join(layout::RGBD),
-        &scene,
-        &camera,
-        reference_start_ns,
-        sub_seed(seed, "rgbd"),
-        opts.noise,
-    )?;
+    let rgbd_frames = if opts.streams_only {
+        0
+    } else {
+        write_json(&dir.join(layout::RGBD).join("intrinsics.json"), &calib)?;
+        rgbd::write_rgbd(
+            &dir.join(layout::RGBD),
+            &scene,
+            &camera,
+            reference_start_ns,
+            sub_seed(seed, "rgbd"),
+            opts.noise,
+        )?
+    };
 
     // --- Ground truth -------------------------------------------------------------------
     let gt = dir.join("ground_truth");

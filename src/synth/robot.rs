@@ -15,11 +15,19 @@ use crate::error::{Error, IoContext, Result};
 use crate::geom::Pose;
 use crate::time::ClockModel;
 
+fn is_zero(v: &i64) -> bool {
+    *v == 0
+}
+
 /// Robot clock and sampling truth.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RobotTruth {
     /// Controller clock (`timestamp`, s since boot) → reference.
     pub clock: ClockModel,
+    /// The log's own latency: the row stamped `t` holds the state of reference time
+    /// `clock(t) − log_latency_ns`.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub log_latency_ns: i64,
     /// Controller cycle in device time.
     pub period_ns: i64,
     /// Device time of the first sample.
@@ -33,7 +41,7 @@ pub struct RobotTruth {
 pub struct RobotSample {
     /// Controller timestamp, ns since boot.
     pub t_dev_ns: i64,
-    /// Reference time at which this state held.
+    /// Reference time of the controller stamp (the state held `log_latency_ns` earlier).
     pub t_ref_ns: i64,
     /// Joint angles, rad.
     pub q: [f64; 6],
@@ -173,7 +181,8 @@ pub fn sample_robot(
     syncs: &[DoSync],
 ) -> Result<Vec<RobotSample>> {
     let t_dev = |k: usize| truth.first_device_ns + k as i64 * truth.period_ns;
-    let times = (0..truth.samples).map(|k| truth.clock.to_reference(t_dev(k)) - reference_start_ns);
+    let times = (0..truth.samples)
+        .map(|k| truth.clock.to_reference(t_dev(k)) - truth.log_latency_ns - reference_start_ns);
     let joints = follow(ur, scenario, times)?;
     let mut out: Vec<RobotSample> = Vec::with_capacity(truth.samples);
     let mut next_sync = 0;
@@ -187,13 +196,13 @@ pub fn sample_robot(
             digital_out = syncs[next_sync].value as u32;
             next_sync += 1;
         }
-        let cutting = scenario.segment_at(t_rel).motion == Motion::Cut;
+        let cutting = scenario.segment_at(t_rel - truth.log_latency_ns).motion == Motion::Cut;
         out.push(RobotSample {
             t_dev_ns: t_dev(k),
             t_ref_ns: t_ref,
             q,
             qd: [0.0; 6],
-            tau: torques(&q, cutting, t_rel as f64 * 1e-9),
+            tau: torques(&q, cutting, (t_rel - truth.log_latency_ns) as f64 * 1e-9),
             base_from_tcp: ur.base_from_tcp(&q),
             digital_out,
         });

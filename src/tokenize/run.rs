@@ -278,7 +278,7 @@ pub fn tokenize_case_with(
         options
             .tast
             .max_rgbd_age_ns
-            .unwrap_or((1.5 * case.manifest.clock.camera_period_ms * 1e6).round() as i64),
+            .unwrap_or(case.manifest.clock.camera_period_ns().unwrap_or(0) * 3 / 2),
     );
     qa.blade_far_steps = tast.blade_far;
     qa.out_of_range.merge(&pit.out_of_range);

@@ -1,0 +1,697 @@
+//! Motion-based temporal calibration of the tracker against the robot, with the hand–eye
+//! calibration fitted jointly (as PLUS's temporal calibration and Kalibr do).
+//!
+//! The tracked end-effector marker and the robot TCP are one rigid body:
+//!
+//! ```text
+//! base_from_blade(m(T)) = robot_base_from_tracker · tracker_from_ee_marker(T) · ee_marker_from_blade
+//! ```
+//!
+//! where `T` is a tracker timestamp and `m(T) = reference_epoch + (T − device_epoch)·(1 + skew)`
+//! the reference time at which that pose was *measured* (clock and latency in one map). The
+//! robot's poses are known at their own measurement times (its clock fit minus the robot log's
+//! latency). The calibration minimises the whitened pose residuals (translation in mm,
+//! rotation in rad, weighted by the tracker's noise) over `m`'s offset and skew and over
+//! corrections of both transforms, by Gauss–Newton with Huber weights. A time shift `δ`
+//! moves the residual by the robot's velocity `v·δ` and angular velocity `ω·δ`, so every
+//! moving sample carries time information; the resolution is the tracker noise over the
+//! speed and √N, sub-millisecond on slow motion.
+//!
+//! The search is seeded by the frame-invariant angular-speed correlation (coarse to fine over
+//! `±search_ns`), then refined continuously. Per-window shifts over the whole case (the model
+//! held fixed) show drift and give the honest uncertainty when the residuals are correlated.
+
+use nalgebra::{
+    Isometry3, Matrix3, Quaternion, SMatrix, SVector, Translation3, UnitQuaternion, Vector3,
+};
+use serde::Serialize;
+
+use super::latency::{LatencyEstimate, LatencyOptions, RotationSignal, estimate_latency};
+use crate::geom::{Pose, RigidJson};
+use crate::time::ClockModel;
+
+/// Options of the calibration; every one is a `case.toml [clock]` setting
+/// (docs/case-format.md §2).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct MotionOptions {
+    /// Largest offset of the initial tracker time map searched, either sign, ns.
+    pub search_ns: i64,
+    /// Window over which drift is checked, ns.
+    pub window_ns: i64,
+    /// Tracker translation noise (1 σ per axis), mm.
+    pub translation_sigma_mm: f64,
+    /// Tracker rotation noise (1 σ per axis), degrees.
+    pub rotation_sigma_deg: f64,
+    /// Longest gap between the two robot samples a residual is interpolated between, ns.
+    pub max_robot_gap_ns: i64,
+    /// Most tracker samples used (evenly strided).
+    pub max_samples: usize,
+    /// Least path length of the blade over the overlap, mm.
+    pub min_motion_mm: f64,
+    /// Fit corrections of `robot_base_from_tracker` and `blade_from_ee_marker` jointly.
+    pub fit_calibration: bool,
+}
+
+impl Default for MotionOptions {
+    fn default() -> Self {
+        MotionOptions {
+            search_ns: 10_000_000_000,
+            window_ns: 60_000_000_000,
+            translation_sigma_mm: 0.15,
+            rotation_sigma_deg: 0.05,
+            max_robot_gap_ns: 50_000_000,
+            max_samples: 24_000,
+            min_motion_mm: 50.0,
+            fit_calibration: true,
+        }
+    }
+}
+
+/// Tracker end-effector marker poses on the tracker's own clock.
+#[derive(Debug, Clone, Copy)]
+pub struct TrackerPoses<'a> {
+    /// Tracker timestamps (`Time [sec]`), device ns, increasing.
+    pub t_dev_ns: &'a [i64],
+    /// Whether each sample has a pose.
+    pub valid: &'a [bool],
+    /// `tracker_from_ee_marker` translation, mm.
+    pub translation_mm: &'a [[f64; 3]],
+    /// `tracker_from_ee_marker` rotation `[w, x, y, z]`.
+    pub rotation_wxyz: &'a [[f64; 4]],
+}
+
+/// Robot TCP (= blade) poses in the base frame at their reference measurement times.
+#[derive(Debug, Clone, Copy)]
+pub struct RobotPoses<'a> {
+    /// Reference time at which each state held, ns, increasing.
+    pub t_ns: &'a [i64],
+    /// `base_from_blade` translation, mm.
+    pub translation_mm: &'a [[f64; 3]],
+    /// `base_from_blade` rotation `[w, x, y, z]`.
+    pub rotation_wxyz: &'a [[f64; 4]],
+}
+
+/// One window's time shift against the fitted model (drift shows here).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct WindowShift {
+    /// Middle of the window, reference ns.
+    pub t_ref_ns: i64,
+    /// Shift of the window's best fit against the model, ns.
+    pub shift_ns: f64,
+    /// Its formal 1 σ, ns.
+    pub sigma_ns: f64,
+    /// Samples in the window.
+    pub samples: usize,
+}
+
+/// The given calibration against the data.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct CalibrationCheck {
+    /// Residual rms of the blade position with the given transforms (time fitted), mm.
+    pub given_residual_rms_mm: f64,
+    /// The same with the fitted transforms, mm.
+    pub fitted_residual_rms_mm: f64,
+    /// How far the fitted `robot_base_from_tracker` moves the tracked workspace's centre, mm.
+    pub base_correction_mm: f64,
+    /// Rotation between the given and the fitted `robot_base_from_tracker`, degrees.
+    pub base_correction_deg: f64,
+    /// How far the fitted `blade_from_ee_marker` moves the blade origin, mm.
+    pub tool_correction_mm: f64,
+    /// Rotation between the given and the fitted `blade_from_ee_marker`, degrees.
+    pub tool_correction_deg: f64,
+}
+
+/// The result of the calibration.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct MotionCalibration {
+    /// Tracker timestamp → reference time at which the pose was measured.
+    pub measured_from_device: ClockModel,
+    /// 1 σ of the map at its device epoch (the middle of the evidence), ns.
+    pub offset_uncertainty_ns: f64,
+    /// 1 σ of its skew, ppm.
+    pub skew_uncertainty_ppm: f64,
+    /// Tracker samples used.
+    pub samples: usize,
+    /// Device-time range of those samples.
+    pub device_span_ns: [i64; 2],
+    /// Blade path length in the overlap, mm.
+    pub motion_mm: f64,
+    /// Residual rms of the blade position, mm.
+    pub residual_rms_mm: f64,
+    /// Residual rms of the blade rotation, degrees.
+    pub residual_rms_deg: f64,
+    /// The angular-speed correlation that seeded the search: lag (ns) and peak.
+    pub seed_lag_ns: i64,
+    /// Peak normalised correlation of the seed.
+    pub seed_correlation: f64,
+    /// Per-window shifts against the model.
+    pub windows: Vec<WindowShift>,
+    /// Spread of the window shifts about the model (rms, ns): drift or an unmodelled clock
+    /// shows as a large value.
+    pub window_rms_ns: f64,
+    /// The fitted `robot_base_from_tracker`.
+    pub robot_base_from_tracker: RigidJson,
+    /// The fitted `blade_from_ee_marker`.
+    pub blade_from_ee_marker: RigidJson,
+    /// The given transforms against the data (`None` when no `robot_base_from_tracker` was
+    /// given and it was estimated from scratch).
+    pub check: Option<CalibrationCheck>,
+}
+
+fn uq(q: [f64; 4]) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_quaternion(Quaternion::new(q[0], q[1], q[2], q[3]))
+}
+
+fn pose(t: [f64; 3], q: [f64; 4]) -> Pose {
+    Isometry3::from_parts(Translation3::new(t[0], t[1], t[2]), uq(q))
+}
+
+fn skew3(v: &Vector3<f64>) -> Matrix3<f64> {
+    Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
+}
+
+/// Small rigid motion `(rotation vector, translation)`.
+fn exp_se3(phi: Vector3<f64>, rho: Vector3<f64>) -> Pose {
+    Isometry3::from_parts(
+        Translation3::from(rho),
+        UnitQuaternion::from_scaled_axis(phi),
+    )
+}
+
+/// The robot's interpolated pose and velocities at one reference time.
+struct RobotAt {
+    p: Vector3<f64>,
+    r: UnitQuaternion<f64>,
+    v: Vector3<f64>,
+    w: Vector3<f64>,
+}
+
+/// Interpolates the robot at increasing times with a moving cursor.
+struct RobotCursor<'a> {
+    robot: &'a RobotPoses<'a>,
+    j: usize,
+    max_gap_ns: i64,
+}
+
+impl RobotCursor<'_> {
+    fn at(&mut self, t: i64) -> Option<RobotAt> {
+        let ts = self.robot.t_ns;
+        if ts.len() < 2 || t < ts[0] || t >= ts[ts.len() - 1] {
+            return None;
+        }
+        if ts[self.j] > t {
+            self.j = ts.partition_point(|&x| x <= t) - 1;
+        }
+        while self.j + 1 < ts.len() && ts[self.j + 1] <= t {
+            self.j += 1;
+        }
+        let j = self.j;
+        let dt = ts[j + 1] - ts[j];
+        if dt <= 0 || dt > self.max_gap_ns {
+            return None;
+        }
+        let f = (t - ts[j]) as f64 / dt as f64;
+        let dts = dt as f64 * 1e-9;
+        let (p0, p1) = (
+            Vector3::from(self.robot.translation_mm[j]),
+            Vector3::from(self.robot.translation_mm[j + 1]),
+        );
+        let (r0, r1) = (
+            uq(self.robot.rotation_wxyz[j]),
+            uq(self.robot.rotation_wxyz[j + 1]),
+        );
+        let d = r1 * r0.inverse();
+        let w = d.scaled_axis() / dts;
+        Some(RobotAt {
+            p: p0 + (p1 - p0) * f,
+            r: UnitQuaternion::from_scaled_axis(d.scaled_axis() * f) * r0,
+            v: (p1 - p0) / dts,
+            w,
+        })
+    }
+}
+
+type Jac = SMatrix<f64, 6, 14>;
+
+/// The unknowns' current values.
+#[derive(Clone, Copy)]
+struct State {
+    map: ClockModel,
+    base_from_tracker: Pose,
+    marker_from_blade: Pose,
+}
+
+struct Accum {
+    h: SMatrix<f64, 14, 14>,
+    g: SVector<f64, 14>,
+    n: usize,
+    chi2: f64,
+    sum_t2: f64,
+    sum_r2: f64,
+}
+
+/// One tracker sample's residual and Jacobian, whitened. `time_only`: only the first two
+/// columns are filled.
+struct Sample {
+    t_dev: i64,
+    e: Pose,
+}
+
+struct Problem<'a> {
+    samples: Vec<Sample>,
+    robot: RobotPoses<'a>,
+    sigma_t: f64,
+    sigma_r: f64,
+    max_gap_ns: i64,
+}
+
+impl Problem<'_> {
+    /// Residuals and Jacobians at `s` over the samples in `range` (device ns), Huber-weighted
+    /// at `huber` whitened units.
+    fn accumulate(&self, s: &State, range: Option<(i64, i64)>, huber: f64) -> Accum {
+        let mut a = Accum {
+            h: SMatrix::zeros(),
+            g: SVector::zeros(),
+            n: 0,
+            chi2: 0.0,
+            sum_t2: 0.0,
+            sum_r2: 0.0,
+        };
+        let mut cur = RobotCursor {
+            robot: &self.robot,
+            j: 0,
+            max_gap_ns: self.max_gap_ns,
+        };
+        let epoch = s.map.device_epoch_ns;
+        for smp in &self.samples {
+            if let Some((lo, hi)) = range
+                && (smp.t_dev < lo || smp.t_dev >= hi)
+            {
+                continue;
+            }
+            let t = s.map.to_reference(smp.t_dev);
+            let Some(r) = cur.at(t) else {
+                continue;
+            };
+            let pp = s.base_from_tracker * smp.e * s.marker_from_blade;
+            let p_p = pp.translation.vector;
+            let r_p = pp.rotation.to_rotation_matrix().into_inner();
+            let rt = r.p - p_p;
+            let rr = (r.r * pp.rotation.inverse()).scaled_axis();
+            let tau = (smp.t_dev - epoch) as f64 * 1e-9;
+            let mut j = Jac::zeros();
+            for k in 0..3 {
+                j[(k, 0)] = r.v[k];
+                j[(k, 1)] = r.v[k] * tau;
+                j[(k + 3, 0)] = r.w[k];
+                j[(k + 3, 1)] = r.w[k] * tau;
+            }
+            let px = skew3(&p_p);
+            j.fixed_view_mut::<3, 3>(0, 2).copy_from(&px);
+            j.fixed_view_mut::<3, 3>(0, 5)
+                .copy_from(&(-Matrix3::identity()));
+            j.fixed_view_mut::<3, 3>(0, 11).copy_from(&(-r_p));
+            j.fixed_view_mut::<3, 3>(3, 2)
+                .copy_from(&(-Matrix3::identity()));
+            j.fixed_view_mut::<3, 3>(3, 8).copy_from(&(-r_p));
+            let mut res = SVector::<f64, 6>::zeros();
+            for k in 0..3 {
+                res[k] = rt[k] / self.sigma_t;
+                res[k + 3] = rr[k] / self.sigma_r;
+            }
+            for k in 0..14 {
+                for row in 0..3 {
+                    j[(row, k)] /= self.sigma_t;
+                    j[(row + 3, k)] /= self.sigma_r;
+                }
+            }
+            let e2 = res.norm_squared();
+            let e = e2.sqrt();
+            let w = if e <= huber { 1.0 } else { huber / e };
+            a.h += j.transpose() * j * w;
+            a.g += j.transpose() * res * w;
+            a.chi2 += e2;
+            a.sum_t2 += rt.norm_squared();
+            a.sum_r2 += rr.norm_squared();
+            a.n += 1;
+        }
+        a
+    }
+
+    /// Gauss–Newton on the time map only (`free = 2`) or on all 14 unknowns.
+    fn solve(&self, s: &mut State, free: usize, iterations: usize) -> Option<Accum> {
+        let mut huber = 1e9;
+        for it in 0..iterations {
+            let a = self.accumulate(s, None, huber);
+            if a.n < 50 {
+                return None;
+            }
+            // Robust scale: after the first pass, Huber at 3 rms of the whitened norms.
+            let rms = (a.chi2 / a.n as f64).sqrt();
+            huber = 3.0 * rms.max(1e-9);
+            let mut h = a.h;
+            // Weak damping of the calibration corrections (1 m, 60°): only directions the
+            // motion cannot see stay put.
+            for k in 2..14 {
+                let sigma = if (2..5).contains(&k) || (8..11).contains(&k) {
+                    1.0
+                } else {
+                    1000.0
+                };
+                h[(k, k)] += 1.0 / (sigma * sigma);
+            }
+            let delta = if free == 2 {
+                let hh = h.fixed_view::<2, 2>(0, 0).into_owned();
+                let gg = a.g.fixed_rows::<2>(0).into_owned();
+                let d = hh.try_inverse()? * -gg;
+                let mut full = SVector::<f64, 14>::zeros();
+                full[0] = d[0];
+                full[1] = d[1];
+                full
+            } else {
+                h.cholesky()?.solve(&-a.g)
+            };
+            apply(s, &delta);
+            let small = delta[0].abs() < 1e-7
+                && delta[1].abs() < 1e-10
+                && delta.fixed_rows::<12>(2).norm() < 1e-7;
+            if small && it >= 2 {
+                break;
+            }
+        }
+        // The accumulation at the final state, for statistics.
+        let a = self.accumulate(s, None, huber);
+        (a.n >= 50).then_some(a)
+    }
+}
+
+fn apply(s: &mut State, d: &SVector<f64, 14>) {
+    // Offset: shift the reference epoch; skew: change the rate about the device epoch.
+    s.map.reference_epoch_ns += (d[0] * 1e9).round() as i64;
+    s.map.skew_ppm += d[1] * 1e6;
+    let phi = Vector3::new(d[2], d[3], d[4]);
+    let rho = Vector3::new(d[5], d[6], d[7]);
+    let psi = Vector3::new(d[8], d[9], d[10]);
+    let tau = Vector3::new(d[11], d[12], d[13]);
+    s.base_from_tracker = exp_se3(phi, rho) * s.base_from_tracker;
+    s.marker_from_blade *= exp_se3(psi, tau);
+}
+
+/// Rigid transform (Kabsch) taking the points `a` onto `b`.
+fn kabsch(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> Option<Pose> {
+    if a.len() < 3 {
+        return None;
+    }
+    let n = a.len() as f64;
+    let ca = a.iter().sum::<Vector3<f64>>() / n;
+    let cb = b.iter().sum::<Vector3<f64>>() / n;
+    let mut h = Matrix3::zeros();
+    for (x, y) in a.iter().zip(b) {
+        h += (x - ca) * (y - cb).transpose();
+    }
+    let svd = h.svd(true, true);
+    let (u, vt) = (svd.u?, svd.v_t?);
+    let mut d = Matrix3::identity();
+    if (vt.transpose() * u.transpose()).determinant() < 0.0 {
+        d[(2, 2)] = -1.0;
+    }
+    let r = vt.transpose() * d * u.transpose();
+    let rot = UnitQuaternion::from_matrix(&r);
+    let t = cb - rot * ca;
+    Some(Isometry3::from_parts(Translation3::from(t), rot))
+}
+
+/// Calibrates the tracker's measurement time (and the transforms) against the robot.
+///
+/// `initial` maps tracker timestamps to a first guess of the reference time (a sync-based
+/// clock, or the identity when both are Unix time). `base_from_tracker` is the given
+/// hand–eye calibration (`None`: estimated from scratch by Kabsch at the seeded times);
+/// `blade_from_ee_marker` the tool calibration. `Err` says why it cannot be done.
+pub fn calibrate(
+    tracker: &TrackerPoses,
+    robot: &RobotPoses,
+    initial: &ClockModel,
+    base_from_tracker: Option<&Pose>,
+    blade_from_ee_marker: &Pose,
+    options: &MotionOptions,
+) -> Result<(MotionCalibration, LatencyEstimate), String> {
+    let n = tracker.t_dev_ns.len();
+    if n < 2 || robot.t_ns.len() < 2 {
+        return Err("a stream has fewer than two samples".into());
+    }
+    // --- Seed: frame-invariant angular-speed correlation over ±search -----------------
+    let t_guess: Vec<i64> = tracker
+        .t_dev_ns
+        .iter()
+        .map(|&t| initial.to_reference(t))
+        .collect();
+    let robot_valid = vec![true; robot.t_ns.len()];
+    let overlap_guess = (t_guess[n - 1].min(robot.t_ns[robot.t_ns.len() - 1])
+        - t_guess[0].max(robot.t_ns[0]))
+    .max(0);
+    // The search cannot exceed a quarter of the overlap (the correlation needs most of it).
+    let search_ns = options
+        .search_ns
+        .min(
+            (t_guess[n - 1] - t_guess[0]).min(robot.t_ns[robot.t_ns.len() - 1] - robot.t_ns[0]) / 4,
+        )
+        .max(200_000_000);
+    let seed = estimate_latency(
+        &RotationSignal {
+            t_ns: &t_guess,
+            valid: tracker.valid,
+            rotation_wxyz: tracker.rotation_wxyz,
+        },
+        &RotationSignal {
+            t_ns: robot.t_ns,
+            valid: &robot_valid,
+            rotation_wxyz: robot.rotation_wxyz,
+        },
+        &LatencyOptions {
+            search_ns,
+            min_motion_deg: 20.0,
+            min_correlation: 0.5,
+        },
+    )
+    .map_err(|why| {
+        format!(
+            "the angular-speed correlation found no start (overlap at the initial guess {:.1} s, searched ±{:.1} s): {why}",
+            overlap_guess as f64 * 1e-9,
+            search_ns as f64 * 1e-9
+        )
+    })?;
+
+    // --- Samples -----------------------------------------------------------------------
+    let valid: Vec<usize> = (0..n).filter(|&i| tracker.valid[i]).collect();
+    let stride = valid.len().div_ceil(options.max_samples.max(1)).max(1);
+    let samples: Vec<Sample> = valid
+        .iter()
+        .step_by(stride)
+        .map(|&i| Sample {
+            t_dev: tracker.t_dev_ns[i],
+            e: pose(tracker.translation_mm[i], tracker.rotation_wxyz[i]),
+        })
+        .collect();
+    if samples.len() < 100 {
+        return Err(format!(
+            "only {} tracker samples of the end-effector have a pose",
+            samples.len()
+        ));
+    }
+    let device_epoch_ns = samples[samples.len() / 2].t_dev;
+    let mut map = *initial;
+    // Re-centre the map at the middle sample, then apply the seed lag.
+    map.reference_epoch_ns = initial.to_reference(device_epoch_ns) - seed.latency_ns;
+    map.device_epoch_ns = device_epoch_ns;
+
+    let marker_from_blade = blade_from_ee_marker.inverse();
+    let lever_mm = marker_from_blade.translation.vector.norm();
+    let sigma_r = options.rotation_sigma_deg.to_radians().max(1e-6);
+    // The predicted blade position carries the marker's rotation noise over the lever arm.
+    let sigma_t = (options.translation_sigma_mm.powi(2) + (sigma_r * lever_mm).powi(2))
+        .sqrt()
+        .max(1e-4);
+    let problem = Problem {
+        samples,
+        robot: *robot,
+        sigma_t,
+        sigma_r,
+        max_gap_ns: options.max_robot_gap_ns,
+    };
+
+    // Motion in the overlap: the blade's path length in the robot log.
+    let motion_mm = {
+        let (a, b) = (map.to_reference(problem.samples[0].t_dev), {
+            map.to_reference(problem.samples[problem.samples.len() - 1].t_dev)
+        });
+        let lo = robot.t_ns.partition_point(|&t| t < a);
+        let hi = robot.t_ns.partition_point(|&t| t <= b);
+        (lo + 1..hi)
+            .map(|k| {
+                (Vector3::from(robot.translation_mm[k])
+                    - Vector3::from(robot.translation_mm[k - 1]))
+                .norm()
+            })
+            .sum::<f64>()
+    };
+    if motion_mm < options.min_motion_mm {
+        return Err(format!(
+            "too little motion: the blade moves {motion_mm:.1} mm while both streams record (at least {} mm needed)",
+            options.min_motion_mm
+        ));
+    }
+
+    // --- Initial hand–eye calibration ------------------------------------------------
+    let given = base_from_tracker.copied();
+    let base0 = match given {
+        Some(x) => x,
+        None => {
+            let mut cur = RobotCursor {
+                robot,
+                j: 0,
+                max_gap_ns: options.max_robot_gap_ns,
+            };
+            let (mut a, mut b) = (Vec::new(), Vec::new());
+            for s in &problem.samples {
+                if let Some(r) = cur.at(map.to_reference(s.t_dev)) {
+                    a.push((s.e * marker_from_blade).translation.vector);
+                    b.push(r.p);
+                }
+            }
+            kabsch(&a, &b).ok_or("too few paired samples to estimate robot_base_from_tracker")?
+        }
+    };
+    let mut state = State {
+        map,
+        base_from_tracker: base0,
+        marker_from_blade,
+    };
+    // Time only, with the transforms as given (or as first estimated).
+    let a_given = problem
+        .solve(&mut state, 2, 30)
+        .ok_or("too few tracker samples overlap the robot log at the seeded time")?;
+    let given_rms = (a_given.sum_t2 / a_given.n as f64).sqrt();
+    let mut a_final = a_given;
+    if options.fit_calibration {
+        // Time and both transforms; twice, the second from the first's robust scale.
+        if let Some(a) = problem.solve(&mut state, 14, 40) {
+            a_final = a;
+        }
+    }
+    let n_used = a_final.n;
+    let dof = (6 * n_used).saturating_sub(14).max(1) as f64;
+    let scale2 = (a_final.chi2 / dof).max(1e-12);
+    let cov = a_final.h.try_inverse().unwrap_or_else(SMatrix::zeros);
+    let formal_offset_ns = (cov[(0, 0)] * scale2).max(0.0).sqrt() * 1e9;
+    let formal_skew_ppm = (cov[(1, 1)] * scale2).max(0.0).sqrt() * 1e6;
+
+    // --- Windows: the model held, one shift per window -----------------------------------
+    let (d0, d1) = (
+        problem.samples[0].t_dev,
+        problem.samples[problem.samples.len() - 1].t_dev,
+    );
+    let mut windows = Vec::new();
+    let mut lo = d0;
+    let win = options.window_ns.max(1_000_000_000);
+    while lo < d1 {
+        let hi = (lo + win).min(d1 + 1);
+        let mut shift = 0.0f64;
+        let mut probe = state;
+        let mut info = 0.0;
+        let mut cnt = 0;
+        for _ in 0..3 {
+            let a = problem.accumulate(&probe, Some((lo, hi)), 3.0 * scale2.sqrt());
+            if a.n < 20 || a.h[(0, 0)] <= 0.0 {
+                cnt = 0;
+                break;
+            }
+            let d = -a.g[0] / a.h[(0, 0)];
+            shift += d * 1e9;
+            probe.map.reference_epoch_ns += (d * 1e9).round() as i64;
+            info = a.h[(0, 0)];
+            cnt = a.n;
+        }
+        if cnt > 0 && info > 0.0 {
+            windows.push(WindowShift {
+                t_ref_ns: state.map.to_reference(lo / 2 + hi / 2),
+                shift_ns: shift,
+                sigma_ns: (scale2 / info).sqrt() * 1e9,
+                samples: cnt,
+            });
+        }
+        lo = hi;
+    }
+    // Honest uncertainty: the windows' scatter about the model, as a σ of the mean.
+    let informative: Vec<&WindowShift> = windows.iter().filter(|w| w.sigma_ns < 5e6).collect();
+    let window_rms_ns = if informative.is_empty() {
+        0.0
+    } else {
+        (informative.iter().map(|w| w.shift_ns.powi(2)).sum::<f64>() / informative.len() as f64)
+            .sqrt()
+    };
+    let (offset_unc, skew_unc) = if informative.len() >= 3 {
+        let k = informative.len() as f64;
+        let spread = window_rms_ns / k.sqrt();
+        let span_s = (d1 - d0) as f64 * 1e-9;
+        (
+            formal_offset_ns.max(spread),
+            formal_skew_ppm.max(spread * 1e-9 / (span_s / 12f64.sqrt()) * 1e6 * 2.0),
+        )
+    } else {
+        (formal_offset_ns, formal_skew_ppm)
+    };
+
+    let fitted_rms_mm = (a_final.sum_t2 / n_used as f64).sqrt();
+    let residual_rms_deg = (a_final.sum_r2 / n_used as f64).sqrt().to_degrees();
+    let check = given.map(|g| {
+        // The corrections, measured where they matter: at the tracked workspace's centre
+        // and at the blade origin.
+        let centre = problem
+            .samples
+            .iter()
+            .map(|s| (s.e * marker_from_blade).translation.vector)
+            .sum::<Vector3<f64>>()
+            / problem.samples.len() as f64;
+        let c = nalgebra::Point3::from(centre);
+        let base_mm = (state.base_from_tracker * c - g * c).norm();
+        let base_deg = state
+            .base_from_tracker
+            .rotation
+            .angle_to(&g.rotation)
+            .to_degrees();
+        let tool_mm = (state.marker_from_blade.translation.vector
+            - marker_from_blade.translation.vector)
+            .norm();
+        let tool_deg = state
+            .marker_from_blade
+            .rotation
+            .angle_to(&marker_from_blade.rotation)
+            .to_degrees();
+        CalibrationCheck {
+            given_residual_rms_mm: given_rms,
+            fitted_residual_rms_mm: fitted_rms_mm,
+            base_correction_mm: base_mm,
+            base_correction_deg: base_deg,
+            tool_correction_mm: tool_mm,
+            tool_correction_deg: tool_deg,
+        }
+    });
+    let cal = MotionCalibration {
+        measured_from_device: state.map,
+        offset_uncertainty_ns: offset_unc,
+        skew_uncertainty_ppm: skew_unc,
+        samples: n_used,
+        device_span_ns: [d0, d1],
+        motion_mm,
+        residual_rms_mm: fitted_rms_mm,
+        residual_rms_deg,
+        seed_lag_ns: seed.latency_ns,
+        seed_correlation: seed.peak_correlation,
+        windows,
+        window_rms_ns,
+        robot_base_from_tracker: RigidJson::from_pose(&state.base_from_tracker),
+        blade_from_ee_marker: RigidJson::from_pose(&state.marker_from_blade.inverse()),
+        check,
+    };
+    Ok((cal, seed))
+}
