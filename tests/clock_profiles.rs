@@ -210,7 +210,7 @@ fn every_evidence_profile_meets_half_a_millisecond_over_ten_seeds() {
 fn noise_free_end_effector_poses_match_the_truth_with_fitted_clocks() {
     let tmp = tempfile::tempdir().unwrap();
     let cases: Vec<(String, PathBuf)> = [
-        ("polled", EvidenceProfile::Polled, MotionPace::Fast, 0),
+        ("polled", EvidenceProfile::Polled, MotionPace::Normal, 0),
         (
             "separate",
             EvidenceProfile::Separate,

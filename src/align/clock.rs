@@ -55,6 +55,9 @@ pub struct ClockFitOptions {
     /// Least delay between a robot sample's controller stamp and its host arrival (MCAP
     /// `log_time`), ns (§7: 0.3 ms). Sets the robot's offset when it has no output syncs.
     pub robot_arrival_min_delay_ns: i64,
+    /// How well that least arrival delay is known (1 σ), ns (default 0.1 ms): weighs the
+    /// arrivals' offset against the output syncs'.
+    pub robot_arrival_delay_sd_ns: i64,
     /// The robot log's own latency: a row stamped `t` holds the state of `robot(t) − it`, ns
     /// (default 0).
     pub robot_log_latency_ns: i64,
@@ -87,6 +90,7 @@ impl Default for ClockFitOptions {
             robot_output_max_delay_ns: Some(1_800_000),
             camera_min_arrival_delay_ns: 4_000_000,
             robot_arrival_min_delay_ns: 300_000,
+            robot_arrival_delay_sd_ns: 100_000,
             robot_log_latency_ns: 0,
             tracker_latency_ns: 0,
             max_uncertainty_ns: 1_000_000,
@@ -299,6 +303,26 @@ pub struct ClockFits {
 }
 
 impl ClockFits {
+    /// The fits whose span uncertainty is over their limit, as `(stream, uncertainty ns,
+    /// limit ns)`: `max_uncertainty_ns` for every stream but the camera, whose frames are
+    /// matched within half a capture period: its limit is the larger of that and a
+    /// twentieth of the period.
+    pub fn over_limit(&self, camera_period_ns: Option<i64>) -> Vec<(String, f64, f64)> {
+        let max = self.options.max_uncertainty_ns as f64;
+        self.fits
+            .iter()
+            .filter_map(|f| {
+                let limit = if f.stream == "camera" {
+                    max.max(camera_period_ns.unwrap_or(0) as f64 / 20.0)
+                } else {
+                    max
+                };
+                let u = f.span_uncertainty_ns();
+                (u > limit).then(|| (f.stream.clone(), u, limit))
+            })
+            .collect()
+    }
+
     /// The fit of `stream`.
     pub fn get(&self, stream: &str) -> Option<&ClockFit> {
         self.fits.iter().find(|f| f.stream == stream)
@@ -888,6 +912,19 @@ pub fn fit_output_edges_with_skew_prior(
     dmax: i64,
     skew_prior_ppm: Option<(f64, f64)>,
 ) -> Result<LineFit, FitError> {
+    fit_output_edges_with_priors(edges, dmin, dmax, skew_prior_ppm, None)
+}
+
+/// [`fit_output_edges_with_skew_prior`] with, besides, a Gaussian measurement of the clock
+/// at one device time: `(device ns, reference ns, sd ns)` (the arrivals' lower envelope less
+/// their least transport delay).
+pub fn fit_output_edges_with_priors(
+    edges: &[OutputEdge],
+    dmin: i64,
+    dmax: i64,
+    skew_prior_ppm: Option<(f64, f64)>,
+    offset_prior: Option<(i64, i64, f64)>,
+) -> Result<LineFit, FitError> {
     check_len(&edges.iter().map(|e| (e.row_ns, 0)).collect::<Vec<_>>(), 2)?;
     let lower: Vec<(i64, i64)> = edges
         .iter()
@@ -927,6 +964,10 @@ pub fn fit_output_edges_with_skew_prior(
         (lo, hi)
     };
     let ((c_lo, c_hi), (b_lo, b_hi)) = (ext(|p| p.0), ext(|p| p.1));
+    let offset_prior = offset_prior.map(|(t, r, sd)| {
+        let (u, y) = f.point((t, r));
+        (u, y, sd.max(1.0))
+    });
     const G: usize = 128;
     let mut cells = Vec::with_capacity(G * G);
     for i in 0..G {
@@ -934,6 +975,9 @@ pub fn fit_output_edges_with_skew_prior(
         for j in 0..G {
             let b = b_lo + (b_hi - b_lo) * (j as f64 + 0.5) / G as f64;
             let mut ll = prior.map_or(0.0, |(mb, sb)| -0.5 * ((b - mb) / sb).powi(2));
+            if let Some((u, y, sd)) = offset_prior {
+                ll -= 0.5 * ((c + b * u - y) / sd).powi(2);
+            }
             for &(u, y, p) in &obs {
                 let x = c + b * u - y;
                 let d = x.min(a).min(p).min(a + p - x);
@@ -1116,11 +1160,15 @@ fn least_delayed_per_bucket(pairs: &[(i64, i64)], buckets: usize) -> Vec<(i64, i
     best.into_iter().flatten().collect()
 }
 
+/// What the robot's host arrivals say of its clock: the skew `(ppm, sd)`, the clock at one
+/// device time less the least transport delay `(device, reference, sd)`, and a note.
+type ArrivalEvidence = (f64, f64, (i64, i64, f64), String);
+
 fn arrival_skew(
     arrivals: &[(i64, i64)],
     over: [i64; 2],
     opts: &ClockFitOptions,
-) -> std::result::Result<(f64, f64, String), String> {
+) -> std::result::Result<ArrivalEvidence, String> {
     if arrivals.len() < opts.min_pairs.max(3) {
         return Err(format!("{} MCAP arrivals", arrivals.len()));
     }
@@ -1136,11 +1184,18 @@ fn arrival_skew(
     let f = fit_lower_envelope(&thinned, opts.gate_mads).map_err(|e| e.to_string())?;
     // Floor: a transport delay whose minimum drifts by ~1.5 µs over a 150 s case.
     let sd = f.skew_uncertainty_ppm.max(0.01);
+    let t_mid = over[0] / 2 + over[1] / 2;
+    let offset = (
+        t_mid,
+        f.model.to_reference(t_mid) - opts.robot_arrival_min_delay_ns,
+        (f.offset_uncertainty_ns.powi(2) + (opts.robot_arrival_delay_sd_ns as f64).powi(2)).sqrt(),
+    );
     Ok((
         f.model.skew_ppm,
         sd,
+        offset,
         format!(
-            "skew from the lower envelope of {}/{} MCAP joint-state arrivals (log_time against header.stamp): {:+.3} ± {sd:.3} ppm; offset from the output syncs",
+            "skew from the lower envelope of {}/{} MCAP joint-state arrivals (log_time against header.stamp): {:+.3} ± {sd:.3} ppm",
             f.inliers, f.pairs, f.model.skew_ppm
         ),
     ))
@@ -1584,7 +1639,7 @@ fn fit_robot(
         .map_err(|e| e.clone())
         .and_then(|a| arrival_skew(a, evidence_span, opts))
     {
-        Ok((mean, sd, note)) => Some((mean, sd, note)),
+        Ok(e) => Some(e),
         Err(why) => {
             notes.push(format!("skew from the output syncs alone ({why})"));
             None
@@ -1617,9 +1672,49 @@ fn fit_robot(
             })
             .collect();
         let mut combined = None;
-        if let Some((mean, sd, note)) = &skew_prior {
+        if let Some((mean, sd, offset, note)) = &skew_prior {
             match fit_output_edges_with_skew_prior(&edges, dmin, dmax, Some((*mean, *sd))) {
-                Ok(f) => combined = Some((f, note.clone())),
+                Ok(f) => {
+                    // The arrivals' offset (their least delay assumed) joins the edges when
+                    // the two agree within 3 σ of their difference.
+                    let (t, r, osd) = *offset;
+                    let gap = (f.model.to_reference(t) - r) as f64;
+                    let tol = 3.0 * (osd.powi(2) + f.offset_uncertainty_ns.powi(2)).sqrt();
+                    let both = (gap.abs() <= tol)
+                        .then(|| {
+                            fit_output_edges_with_priors(
+                                &edges,
+                                dmin,
+                                dmax,
+                                Some((*mean, *sd)),
+                                Some(*offset),
+                            )
+                            .ok()
+                        })
+                        .flatten();
+                    match both {
+                        Some(g) => {
+                            combined = Some((
+                                g,
+                                format!(
+                                    "{note}; offset from the output syncs and the arrivals' lower envelope less {:.3} ± {:.3} ms (clock.robot_arrival_min_delay_ms), {:+.3} ms apart",
+                                    opts.robot_arrival_min_delay_ns as f64 * 1e-6,
+                                    osd * 1e-6,
+                                    gap * 1e-6
+                                ),
+                            ))
+                        }
+                        None => {
+                            notes.push(format!(
+                                "the MCAP arrivals' offset is {:+.3} ms from the output syncs' (beyond {:.3} ms): the least transport delay is not {:.3} ms; offset from the syncs alone",
+                                -gap * 1e-6,
+                                tol * 1e-6,
+                                opts.robot_arrival_min_delay_ns as f64 * 1e-6
+                            ));
+                            combined = Some((f, note.clone()));
+                        }
+                    }
+                }
                 Err(e) => notes.push(format!(
                     "the MCAP arrival skew {mean:+.3} ± {sd:.3} ppm contradicts the output syncs ({e}): not used"
                 )),

@@ -4,18 +4,21 @@
 //! The tracked end-effector marker and the robot TCP are one rigid body:
 //!
 //! ```text
-//! base_from_blade(m(T)) = robot_base_from_tracker · tracker_from_ee_marker(T) · ee_marker_from_blade
+//! robot_base_from_tracker · tracker_from_ee_marker(T) = base_from_blade(m(T)) · blade_from_ee_marker
 //! ```
 //!
 //! where `T` is a tracker timestamp and `m(T) = reference_epoch + (T − device_epoch)·(1 + skew)`
 //! the reference time at which that pose was *measured* (clock and latency in one map). The
 //! robot's poses are known at their own measurement times (its clock fit minus the robot log's
-//! latency). The calibration minimises the whitened pose residuals (translation in mm,
-//! rotation in rad, weighted by the tracker's noise) over `m`'s offset and skew and over
-//! corrections of both transforms, by Gauss–Newton with Huber weights. A time shift `δ`
-//! moves the residual by the robot's velocity `v·δ` and angular velocity `ω·δ`, so every
-//! moving sample carries time information; the resolution is the tracker noise over the
-//! speed and √N, sub-millisecond on slow motion.
+//! latency). The calibration predicts the marker's pose from the robot
+//! (`(robot_base_from_tracker)⁻¹ · base_from_blade(m(T)) · blade_from_ee_marker`) and
+//! minimises the residuals against the tracked pose where the tracker's noise is (translation
+//! in mm at the marker origin, rotation in rad, each whitened by its noise, so the rotation
+//! noise is not amplified over the blade's lever arm) over `m`'s offset and skew and over
+//! corrections of both transforms, by Gauss–Newton with Huber weights. A time shift `δ` moves
+//! the prediction with the robot's velocity and angular velocity, so every moving sample
+//! carries time information; the resolution is the tracker noise over the speed and √N,
+//! sub-millisecond on slow motion.
 //!
 //! The search is seeded by the frame-invariant angular-speed correlation (coarse to fine over
 //! `±search_ns`), then refined continuously. Per-window shifts over the whole case (the model
@@ -107,7 +110,8 @@ pub struct WindowShift {
 /// The given calibration against the data.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct CalibrationCheck {
-    /// Residual rms of the blade position with the given transforms (time fitted), mm.
+    /// Residual rms of the marker position (tracked against predicted from the robot) with
+    /// the given transforms (time fitted), mm.
     pub given_residual_rms_mm: f64,
     /// The same with the fitted transforms, mm.
     pub fitted_residual_rms_mm: f64,
@@ -136,9 +140,9 @@ pub struct MotionCalibration {
     pub device_span_ns: [i64; 2],
     /// Blade path length in the overlap, mm.
     pub motion_mm: f64,
-    /// Residual rms of the blade position, mm.
+    /// Residual rms of the marker position (tracked against predicted from the robot), mm.
     pub residual_rms_mm: f64,
-    /// Residual rms of the blade rotation, degrees.
+    /// Residual rms of the marker rotation, degrees.
     pub residual_rms_deg: f64,
     /// The angular-speed correlation that seeded the search: lag (ns) and peak.
     pub seed_lag_ns: i64,
@@ -238,7 +242,7 @@ type Jac = SMatrix<f64, 6, 14>;
 struct State {
     map: ClockModel,
     base_from_tracker: Pose,
-    marker_from_blade: Pose,
+    blade_from_marker: Pose,
 }
 
 struct Accum {
@@ -293,27 +297,38 @@ impl Problem<'_> {
             let Some(r) = cur.at(t) else {
                 continue;
             };
-            let pp = s.base_from_tracker * smp.e * s.marker_from_blade;
-            let p_p = pp.translation.vector;
-            let r_p = pp.rotation.to_rotation_matrix().into_inner();
-            let rt = r.p - p_p;
-            let rr = (r.r * pp.rotation.inverse()).scaled_axis();
+            // The marker predicted from the robot, in the tracker frame.
+            let tracker_from_base = s.base_from_tracker.inverse();
+            let rx_t = tracker_from_base.rotation.to_rotation_matrix().into_inner();
+            let r_b = r.r.to_rotation_matrix().into_inner();
+            let y_t = s.blade_from_marker.translation.vector;
+            let q = r.p + r.r * y_t; // marker origin in the base frame
+            let pred_t = tracker_from_base * nalgebra::Point3::from(q);
+            let pred_r = tracker_from_base.rotation * r.r * s.blade_from_marker.rotation;
+            let rt = smp.e.translation.vector - pred_t.coords;
+            let rr = (smp.e.rotation * pred_r.inverse()).scaled_axis();
             let tau = (smp.t_dev - epoch) as f64 * 1e-9;
+            let dq_dt = r.v + r.w.cross(&(r.r * y_t));
+            let dt_t = -(rx_t * dq_dt);
+            let dt_r = -(rx_t * r.w);
             let mut j = Jac::zeros();
             for k in 0..3 {
-                j[(k, 0)] = r.v[k];
-                j[(k, 1)] = r.v[k] * tau;
-                j[(k + 3, 0)] = r.w[k];
-                j[(k + 3, 1)] = r.w[k] * tau;
+                j[(k, 0)] = dt_t[k];
+                j[(k, 1)] = dt_t[k] * tau;
+                j[(k + 3, 0)] = dt_r[k];
+                j[(k + 3, 1)] = dt_r[k] * tau;
             }
-            let px = skew3(&p_p);
-            j.fixed_view_mut::<3, 3>(0, 2).copy_from(&px);
-            j.fixed_view_mut::<3, 3>(0, 5)
-                .copy_from(&(-Matrix3::identity()));
-            j.fixed_view_mut::<3, 3>(0, 11).copy_from(&(-r_p));
-            j.fixed_view_mut::<3, 3>(3, 2)
-                .copy_from(&(-Matrix3::identity()));
-            j.fixed_view_mut::<3, 3>(3, 8).copy_from(&(-r_p));
+            // robot_base_from_tracker ← exp(φ, ρ) · it (base frame).
+            j.fixed_view_mut::<3, 3>(0, 2)
+                .copy_from(&(-(rx_t * skew3(&q))));
+            j.fixed_view_mut::<3, 3>(0, 5).copy_from(&rx_t);
+            j.fixed_view_mut::<3, 3>(3, 2).copy_from(&rx_t);
+            // blade_from_ee_marker ← exp(α, β) · it (blade frame).
+            let rxb = rx_t * r_b;
+            j.fixed_view_mut::<3, 3>(0, 8)
+                .copy_from(&(rxb * skew3(&y_t)));
+            j.fixed_view_mut::<3, 3>(0, 11).copy_from(&(-rxb));
+            j.fixed_view_mut::<3, 3>(3, 8).copy_from(&(-rxb));
             let mut res = SVector::<f64, 6>::zeros();
             for k in 0..3 {
                 res[k] = rt[k] / self.sigma_t;
@@ -394,7 +409,7 @@ fn apply(s: &mut State, d: &SVector<f64, 14>) {
     let psi = Vector3::new(d[8], d[9], d[10]);
     let tau = Vector3::new(d[11], d[12], d[13]);
     s.base_from_tracker = exp_se3(phi, rho) * s.base_from_tracker;
-    s.marker_from_blade *= exp_se3(psi, tau);
+    s.blade_from_marker = exp_se3(psi, tau) * s.blade_from_marker;
 }
 
 /// Rigid transform (Kabsch) taking the points `a` onto `b`.
@@ -504,13 +519,8 @@ pub fn calibrate(
     map.reference_epoch_ns = initial.to_reference(device_epoch_ns) - seed.latency_ns;
     map.device_epoch_ns = device_epoch_ns;
 
-    let marker_from_blade = blade_from_ee_marker.inverse();
-    let lever_mm = marker_from_blade.translation.vector.norm();
     let sigma_r = options.rotation_sigma_deg.to_radians().max(1e-6);
-    // The predicted blade position carries the marker's rotation noise over the lever arm.
-    let sigma_t = (options.translation_sigma_mm.powi(2) + (sigma_r * lever_mm).powi(2))
-        .sqrt()
-        .max(1e-4);
+    let sigma_t = options.translation_sigma_mm.max(1e-4);
     let problem = Problem {
         samples,
         robot: *robot,
@@ -554,8 +564,8 @@ pub fn calibrate(
             let (mut a, mut b) = (Vec::new(), Vec::new());
             for s in &problem.samples {
                 if let Some(r) = cur.at(map.to_reference(s.t_dev)) {
-                    a.push((s.e * marker_from_blade).translation.vector);
-                    b.push(r.p);
+                    a.push(s.e.translation.vector);
+                    b.push(r.p + r.r * blade_from_ee_marker.translation.vector);
                 }
             }
             kabsch(&a, &b).ok_or("too few paired samples to estimate robot_base_from_tracker")?
@@ -564,7 +574,7 @@ pub fn calibrate(
     let mut state = State {
         map,
         base_from_tracker: base0,
-        marker_from_blade,
+        blade_from_marker: *blade_from_ee_marker,
     };
     // Time only, with the transforms as given (or as first estimated).
     let a_given = problem
@@ -649,7 +659,7 @@ pub fn calibrate(
         let centre = problem
             .samples
             .iter()
-            .map(|s| (s.e * marker_from_blade).translation.vector)
+            .map(|s| s.e.translation.vector)
             .sum::<Vector3<f64>>()
             / problem.samples.len() as f64;
         let c = nalgebra::Point3::from(centre);
@@ -659,13 +669,15 @@ pub fn calibrate(
             .rotation
             .angle_to(&g.rotation)
             .to_degrees();
-        let tool_mm = (state.marker_from_blade.translation.vector
-            - marker_from_blade.translation.vector)
+        // The blade origin in the marker frame, fitted and given.
+        let origin = nalgebra::Point3::origin();
+        let tool_mm = (state.blade_from_marker.inverse() * origin
+            - blade_from_ee_marker.inverse() * origin)
             .norm();
         let tool_deg = state
-            .marker_from_blade
+            .blade_from_marker
             .rotation
-            .angle_to(&marker_from_blade.rotation)
+            .angle_to(&blade_from_ee_marker.rotation)
             .to_degrees();
         CalibrationCheck {
             given_residual_rms_mm: given_rms,
@@ -690,7 +702,7 @@ pub fn calibrate(
         windows,
         window_rms_ns,
         robot_base_from_tracker: RigidJson::from_pose(&state.base_from_tracker),
-        blade_from_ee_marker: RigidJson::from_pose(&state.marker_from_blade.inverse()),
+        blade_from_ee_marker: RigidJson::from_pose(&state.blade_from_marker),
         check,
     };
     Ok((cal, seed))

@@ -101,13 +101,17 @@ pub fn align_case(
         })
     };
     // The uncertainty gate: every fit, and the latency.
-    let mut over = Vec::new();
-    for f in &clocks.fits {
-        let u = f.span_uncertainty_ns();
-        if u > opts.max_uncertainty_ns as f64 {
-            over.push(format!("{} clock ±{:.3} ms", f.stream, u * 1e-6));
-        }
-    }
+    let mut over: Vec<String> = clocks
+        .over_limit(case.manifest.clock.camera_period_ns())
+        .into_iter()
+        .map(|(stream, u, limit)| {
+            format!(
+                "{stream} clock ±{:.3} ms (limit {:.3} ms)",
+                u * 1e-6,
+                limit * 1e-6
+            )
+        })
+        .collect();
     if latency.uncertainty_ns > opts.max_uncertainty_ns {
         over.push(format!(
             "tracker latency ±{:.3} ms",
@@ -285,7 +289,7 @@ pub fn fit_case_clocks(
         evidence_pairs: Vec::new(),
     };
     fit.notes.push(format!(
-        "measurement time from pose residuals against the {robot_name} TCP: {} samples, blade residual {:.3} mm / {:.4}° rms, skew {:+.3} ± {:.3} ppm, {} windows with {:.1} µs rms shift",
+        "measurement time from pose residuals against the {robot_name} TCP: {} samples, marker residual {:.3} mm / {:.4}° rms, skew {:+.3} ± {:.3} ppm, {} windows with {:.1} µs rms shift",
         motion.samples,
         motion.residual_rms_mm,
         motion.residual_rms_deg,
@@ -342,7 +346,7 @@ pub fn fit_case_clocks(
     };
     if let Some(c) = &motion.check {
         fit.notes.push(format!(
-            "registration against the data: robot_base_from_tracker off by {:.2} mm / {:.3}°, blade_from_ee_marker by {:.2} mm / {:.3}°; blade residual {:.3} mm as given, {:.3} mm fitted",
+            "registration against the data: robot_base_from_tracker off by {:.2} mm / {:.3}°, blade_from_ee_marker by {:.2} mm / {:.3}°; marker residual {:.3} mm as given, {:.3} mm fitted",
             c.base_correction_mm,
             c.base_correction_deg,
             c.tool_correction_mm,

@@ -331,19 +331,15 @@ pub fn evaluate(p: &PreparedCase, config: &CurationConfig) -> Vec<Flag> {
         }
     }
     let clocks = &p.aligned.provenance.clocks;
-    for f in &clocks.fits {
-        let u_ms = f.span_uncertainty_ns() * 1e-6;
-        let max_ms = clocks.options.max_uncertainty_ns as f64 * 1e-6;
-        if u_ms > max_ms {
-            case_flags.push(flag(
-                "clock_uncertainty_accepted",
-                Scope::Case,
-                u_ms,
-                max_ms,
-                "ms",
-                &f.stream,
-            ));
-        }
+    for (stream, u, limit) in clocks.over_limit(p.case.manifest.clock.camera_period_ns()) {
+        case_flags.push(flag(
+            "clock_uncertainty_accepted",
+            Scope::Case,
+            u * 1e-6,
+            limit * 1e-6,
+            "ms",
+            &stream,
+        ));
     }
 
     // Tracking during the cuts.
