@@ -390,7 +390,13 @@ fn a_wrong_hand_eye_calibration_is_detected_with_its_residual() {
             c.base_correction_mm < 1.0 && c.base_correction_deg < 0.2,
             "{c:?}"
         );
-        let x = reg.robot_base_from_tracker.matrix.to_pose(1e-6).unwrap();
+        let x = reg
+            .robot_base_from_tracker
+            .as_ref()
+            .unwrap()
+            .matrix
+            .to_pose(1e-6)
+            .unwrap();
         for (label, wrong, mm, deg) in [
             (
                 "5 mm",
@@ -406,7 +412,8 @@ fn a_wrong_hand_eye_calibration_is_detected_with_its_residual() {
             ),
         ] {
             let mut bad = reg.clone();
-            bad.robot_base_from_tracker.matrix = arthrocut::geom::RigidJson::from_pose(&wrong);
+            bad.robot_base_from_tracker.as_mut().unwrap().matrix =
+                arthrocut::geom::RigidJson::from_pose(&wrong);
             let (_, _, m) = fit_case_clocks(&case, &streams, &bad, &opts).unwrap();
             let c = m.check.unwrap();
             eprintln!("{label}: {c:?}");
@@ -421,5 +428,30 @@ fn a_wrong_hand_eye_calibration_is_detected_with_its_residual() {
                 assert!((c.base_correction_deg - deg).abs() < 0.1, "{label}: {c:?}");
             }
         }
+        // No hand–eye calibration at all: estimated from the motion, the clock unchanged.
+        let mut none = reg.clone();
+        none.robot_base_from_tracker = None;
+        let (clocks, latency, m) = fit_case_clocks(&case, &streams, &none, &opts).unwrap();
+        assert!(m.check.is_none());
+        let est = m.robot_base_from_tracker.to_pose(1e-6).unwrap();
+        let c = nalgebra::Point3::new(0.0, 0.0, -1700.0);
+        let (d_mm, d_deg) = (
+            (est * c - x * c).norm(),
+            est.rotation.angle_to(&x.rotation).to_degrees(),
+        );
+        eprintln!("estimated hand–eye: {d_mm:.3} mm, {d_deg:.4}° from the truth");
+        assert!(d_mm < 0.5 && d_deg < 0.05, "{d_mm} mm {d_deg}°");
+        let truth = synth::read_truth(dir).unwrap();
+        let t = clocks.get("tracker").unwrap();
+        let shift = |m: &ClockModel, l: i64| ClockModel {
+            reference_epoch_ns: m.reference_epoch_ns - l,
+            ..*m
+        };
+        let err = worst_over(
+            &shift(&t.model, latency.latency_ns),
+            &shift(&truth.tracker.clock, truth.tracker.latency_ns),
+            t.device_span_ns,
+        );
+        assert!(err < 500_000, "{err} ns");
     }
 }

@@ -178,6 +178,7 @@ fn ndi_end_effector_equals_robot_tcp_after_undoing_the_clocks() {
     let reg: Registration = read_json(&case.join(&m.files.registration)).unwrap();
     let tracker_from_base = reg
         .robot_base_from_tracker
+        .unwrap()
         .matrix
         .to_pose(1e-6)
         .unwrap()

@@ -289,3 +289,44 @@ fn tast_blade_distances_match_the_timeline_within_half_a_bin() {
     }
     eprintln!("{compared} steps compared, worst {worst:.4} mm");
 }
+
+/// A console that logs command targets in the robot base frame (`"frame": "base"`) gives
+/// the actions of one that logs them in the bone's CT frame: the tokenizer puts them into
+/// the CT through the aligned bone pose and the registration.
+#[test]
+fn robot_base_command_targets_give_the_actions_of_ct_targets() {
+    use arthrocut::export::build::prepare_case;
+    let tmp = tempdir();
+    let base = tmp.path().join("base");
+    synth_tiny(&base, &["--commands-in-base-frame"]);
+    let text = std::fs::read_to_string(base.join("console/console.jsonl")).unwrap();
+    assert!(text.contains(r#""frame":"base""#));
+    let ct = prepare_case(&fixture(), &mut Default::default()).unwrap();
+    let b = prepare_case(&base, &mut Default::default()).unwrap();
+    let (ra, rb) = (&ct.tokens.actions, &b.tokens.actions);
+    assert_eq!(ra.len(), rb.len());
+    assert!(ra.len() >= 20);
+    let mut worst: f64 = 0.0;
+    let mut unconverted = 0;
+    for (x, y) in ra.iter().zip(rb) {
+        assert_eq!((x.step, x.primitive), (y.step, y.primitive));
+        if let Some(why) = &y.unconverted {
+            // The generator occludes the femur marker around the third cut.
+            assert!(why.contains("not tracked within 100 ms"), "{why}");
+            unconverted += 1;
+            continue;
+        }
+        let decode = |r: &arthrocut::tokenize::run::ActionRow, p: &arthrocut::export::build::PreparedCase| {
+            r.action.unwrap().decode(Some(&p.tokens.anchor)).target_ct_mm
+        };
+        if let (Some(p), Some(q)) = (decode(x, &ct), decode(y, &b)) {
+            for k in 0..3 {
+                worst = worst.max((p[k] - q[k]).abs());
+            }
+        }
+    }
+    eprintln!("largest CT target difference: {worst:.3} mm; {unconverted} not converted");
+    assert_eq!(b.tokens.qa.commands_unconverted, unconverted);
+    assert!(unconverted <= 2, "{unconverted}");
+    assert!(worst < 1.0, "{worst} mm");
+}

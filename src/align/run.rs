@@ -228,10 +228,11 @@ pub fn fit_case_clocks(
             )
         })
     };
-    let base_from_tracker = pose_of(
-        "robot_base_from_tracker",
-        &registration.robot_base_from_tracker,
-    )?;
+    let base_from_tracker = registration
+        .robot_base_from_tracker
+        .as_ref()
+        .map(|t| pose_of("robot_base_from_tracker", t))
+        .transpose()?;
     let blade_from_marker = pose_of("blade_from_ee_marker", &registration.blade_from_ee_marker)?;
     let pending = clocks
         .pending
@@ -251,7 +252,7 @@ pub fn fit_case_clocks(
             rotation_wxyz: &robot.tcp_rotation_wxyz,
         },
         &initial,
-        Some(&base_from_tracker),
+        base_from_tracker.as_ref(),
         &blade_from_marker,
         &opts.motion,
     )
@@ -344,6 +345,12 @@ pub fn fit_case_clocks(
             (l, m_sigma)
         }
     };
+    if motion.check.is_none() {
+        fit.notes.push(format!(
+            "no robot_base_from_tracker in the registration: estimated from the motion (marker residual {:.3} mm rms), in provenance.motion",
+            motion.residual_rms_mm
+        ));
+    }
     if let Some(c) = &motion.check {
         fit.notes.push(format!(
             "registration against the data: robot_base_from_tracker off by {:.2} mm / {:.3}°, blade_from_ee_marker by {:.2} mm / {:.3}°; marker residual {:.3} mm as given, {:.3} mm fitted",

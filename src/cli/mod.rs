@@ -67,6 +67,10 @@ pub enum Command {
         /// Write only the streams: no CT, MR or RGB-D (for clock sweeps; cannot be built).
         #[arg(long)]
         streams_only: bool,
+        /// Log command targets in the robot base frame (`"frame": "base"`), as robot
+        /// consoles do.
+        #[arg(long)]
+        commands_in_base_frame: bool,
         /// Replace the output folder if it exists.
         #[arg(long)]
         force: bool,
@@ -279,6 +283,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             pace,
             tracker_noise,
             streams_only,
+            commands_in_base_frame,
             force,
         } => {
             if force && out.exists() {
@@ -296,6 +301,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
                     max_skew_ppm,
                     pace,
                     tracker_noise: tracker_noise.map(|v| [v[0], v[1]]),
+                    commands_in_base_frame,
                 },
                 streams_only,
             };
@@ -689,12 +695,13 @@ fn build(
     );
     let q = &r.qa;
     println!(
-        "  tokens: PIT {}, TAST mean {:.1} per step; {} values out of range, {} safety violations, {} commands outside the grid",
+        "  tokens: PIT {}, TAST mean {:.1} per step; {} values out of range, {} safety violations, {} commands outside the grid, {} robot-base targets not converted",
         q.pit_tokens,
         q.tast_tokens_mean,
         q.out_of_range.total(),
         q.safety_violations,
-        q.commands_outside_grid
+        q.commands_outside_grid,
+        q.commands_unconverted
     );
     for f in &r.flags {
         let scope = match f.scope {

@@ -517,8 +517,10 @@ pub struct Registration {
     pub tibia_marker_from_ct: RegisteredTransform,
     /// End-effector marker frame → saw blade frame (tool calibration).
     pub blade_from_ee_marker: RegisteredTransform,
-    /// Tracker (camera) frame → robot base frame, from the robot's registration.
-    pub robot_base_from_tracker: RegisteredTransform,
+    /// Tracker (camera) frame → robot base frame, from the robot's hand–eye registration;
+    /// absent when there is none: the motion-based calibration then estimates it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robot_base_from_tracker: Option<RegisteredTransform>,
     /// MR (its own LPS frame) → CT (LPS); absent when the MR is not registered.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ct_from_mr: Option<RegisteredTransform>,

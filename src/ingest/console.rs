@@ -29,8 +29,27 @@ pub enum MovePurpose {
     Retract,
 }
 
+/// The frame a command's `target_mm` is in.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TargetFrame {
+    /// The bone's CT frame, LPS mm (the contract's default).
+    #[default]
+    Ct,
+    /// The robot base frame, mm (what robot consoles log): put into the bone's CT frame at
+    /// the command's grid step with the aligned bone pose and the registration.
+    Base,
+}
+
+impl TargetFrame {
+    fn is_ct(&self) -> bool {
+        *self == TargetFrame::Ct
+    }
+}
+
 /// A motion command sent to the robot (the action ground truth). Plane ids are one of
-/// [`PLANE_IDS`]; `target_mm` is the blade target in the bone's CT frame, LPS mm.
+/// [`PLANE_IDS`]; `target_mm` is the blade target in the bone's CT frame, LPS mm, unless
+/// `frame` says the robot base frame.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(tag = "command", rename_all = "SCREAMING_SNAKE_CASE")]
 pub enum Command {
@@ -44,6 +63,9 @@ pub enum Command {
         plane: Option<&'static str>,
         /// Why the move is made, when the console says.
         purpose: Option<MovePurpose>,
+        /// Frame of `target_mm`.
+        #[serde(skip_serializing_if = "TargetFrame::is_ct")]
+        frame: TargetFrame,
     },
     /// `ALIGN`: bring the blade onto a plane.
     Align {
@@ -53,6 +75,9 @@ pub enum Command {
         plane: &'static str,
         /// Blade target, CT LPS mm.
         target_mm: [f64; 3],
+        /// Frame of `target_mm`.
+        #[serde(skip_serializing_if = "TargetFrame::is_ct")]
+        frame: TargetFrame,
     },
     /// `CUT`: feed the saw along a plane.
     Cut {
@@ -64,6 +89,9 @@ pub enum Command {
         depth_mm: f64,
         /// Blade target at the end of the cut, CT LPS mm.
         target_mm: [f64; 3],
+        /// Frame of `target_mm`.
+        #[serde(skip_serializing_if = "TargetFrame::is_ct")]
+        frame: TargetFrame,
     },
 }
 
@@ -94,13 +122,42 @@ impl Command {
         }
     }
 
-    /// The blade target, CT LPS mm.
+    /// The blade target, mm in [`Command::frame`].
     pub fn target_mm(&self) -> [f64; 3] {
         match self {
             Command::Move { target_mm, .. }
             | Command::Align { target_mm, .. }
             | Command::Cut { target_mm, .. } => *target_mm,
         }
+    }
+
+    /// The frame of the target.
+    pub fn frame(&self) -> TargetFrame {
+        match self {
+            Command::Move { frame, .. }
+            | Command::Align { frame, .. }
+            | Command::Cut { frame, .. } => *frame,
+        }
+    }
+
+    /// The same command with its target replaced by `target_mm` in the bone's CT frame.
+    pub fn in_ct(&self, target_ct_mm: [f64; 3]) -> Command {
+        let mut c = self.clone();
+        match &mut c {
+            Command::Move {
+                target_mm, frame, ..
+            }
+            | Command::Align {
+                target_mm, frame, ..
+            }
+            | Command::Cut {
+                target_mm, frame, ..
+            } => {
+                *target_mm = target_ct_mm;
+                *frame = TargetFrame::Ct;
+            }
+        }
+        c
     }
 }
 
@@ -434,6 +491,7 @@ fn command(obj: &Map<String, Value>) -> Result<Command, String> {
             "plane",
             "depth_mm",
             "purpose",
+            "frame",
         ],
     )?;
     let verb = string(obj, "command", "command")?;
@@ -470,6 +528,12 @@ fn command(obj: &Map<String, Value>) -> Result<Command, String> {
             t
         }
         _ => return Err(format!("{ctx}: `target_mm` must be an array of 3 numbers")),
+    };
+    let frame = match obj.get("frame") {
+        None => TargetFrame::Ct,
+        Some(Value::String(f)) if f == "ct" => TargetFrame::Ct,
+        Some(Value::String(f)) if f == "base" => TargetFrame::Base,
+        Some(_) => return Err(format!("{ctx}: `frame` must be \"ct\" or \"base\"")),
     };
     let plane = match obj.get("plane") {
         None => None,
@@ -508,17 +572,20 @@ fn command(obj: &Map<String, Value>) -> Result<Command, String> {
             target_mm,
             plane,
             purpose,
+            frame,
         },
         "ALIGN" => Command::Align {
             bone,
             plane: plane.ok_or_else(need_plane)?,
             target_mm,
+            frame,
         },
         _ => Command::Cut {
             bone,
             plane: plane.ok_or_else(need_plane)?,
             depth_mm: depth_mm.ok_or(format!("{ctx}: missing field `depth_mm`"))?,
             target_mm,
+            frame,
         },
     })
 }
@@ -748,6 +815,7 @@ mod tests {
                 target_mm: [1.0, 2.0, 3.0],
                 plane: Some("tibial"),
                 purpose: Some(MovePurpose::Retract),
+                frame: TargetFrame::Ct,
             })
         );
         assert_eq!(log.unknown_count(), 3);
@@ -756,6 +824,24 @@ mod tests {
         assert_eq!(log.events[9].event.kind(), "camera_fault");
         assert_eq!(log.events[8].event.kind(), "phase_end");
         assert!(!format!("{log:?}").contains("secret"));
+    }
+
+    #[test]
+    fn command_targets_may_be_in_the_robot_base_frame() {
+        let text = [
+            r#"{"t_ns":1,"seq":0,"type":"command","command":"MOVE","bone":"femur","target_mm":[1,2,3],"frame":"base"}"#,
+            r#"{"t_ns":2,"seq":1,"type":"command","command":"CUT","bone":"tibia","plane":"tibial","depth_mm":4,"target_mm":[1,2,3],"frame":"ct"}"#,
+        ]
+        .join("\n");
+        let log = read_str(&text).unwrap();
+        let frames: Vec<TargetFrame> = log.commands().map(|(_, c)| c.frame()).collect();
+        assert_eq!(frames, [TargetFrame::Base, TargetFrame::Ct]);
+        let ConsoleEvent::Command(c) = &log.events[0].event else {
+            panic!()
+        };
+        let ct = c.in_ct([4.0, 5.0, 6.0]);
+        assert_eq!((ct.frame(), ct.target_mm()), (TargetFrame::Ct, [4.0, 5.0, 6.0]));
+        assert_eq!((ct.verb(), ct.bone()), ("MOVE", Bone::Femur));
     }
 
     #[test]
@@ -788,6 +874,10 @@ mod tests {
             (
                 r#"{"t_ns":6,"seq":1,"type":"command","command":"MOVE","bone":"fibula","target_mm":[1,2,3]}"#,
                 "`bone` \"fibula\" must be femur or tibia",
+            ),
+            (
+                r#"{"t_ns":6,"seq":1,"type":"command","command":"MOVE","bone":"femur","target_mm":[1,2,3],"frame":"world"}"#,
+                "`frame` must be \"ct\" or \"base\"",
             ),
             (
                 r#"{"t_ns":6,"seq":1,"type":"command","command":"MOVE","bone":"femur","target_mm":[1,2]}"#,

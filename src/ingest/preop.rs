@@ -135,7 +135,9 @@ pub fn read_registration(path: &Path, tol: &PreopTolerances) -> Result<Registrat
     check("femur_marker_from_ct", &reg.femur_marker_from_ct)?;
     check("tibia_marker_from_ct", &reg.tibia_marker_from_ct)?;
     check("blade_from_ee_marker", &reg.blade_from_ee_marker)?;
-    check("robot_base_from_tracker", &reg.robot_base_from_tracker)?;
+    if let Some(t) = &reg.robot_base_from_tracker {
+        check("robot_base_from_tracker", t)?;
+    }
     if let Some(t) = &reg.ct_from_mr {
         check("ct_from_mr", t)?;
     }

@@ -221,6 +221,9 @@ pub struct Timing {
     pub pace: MotionPace,
     /// Tracker noise of a noisy case `[mm, degrees]` (`None`: 0.1 mm, 0.03°).
     pub tracker_noise: Option<[f64; 2]>,
+    /// The console logs command targets in the robot base frame (`"frame": "base"`), as
+    /// robot consoles do, instead of the bone's CT frame.
+    pub commands_in_base_frame: bool,
 }
 
 impl Timing {
@@ -630,7 +633,7 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
         femur_marker_from_ct: reg(&w.femur_marker_from_ct, 0.38, "paired-point + surface ICP"),
         tibia_marker_from_ct: reg(&w.tibia_marker_from_ct, 0.42, "paired-point + surface ICP"),
         blade_from_ee_marker: reg(&w.blade_from_ee_marker, 0.12, "pivot + plane calibration"),
-        robot_base_from_tracker: reg(&w.base_from_tracker(), 0.25, "hand-eye (AX = XB)"),
+        robot_base_from_tracker: Some(reg(&w.base_from_tracker(), 0.25, "hand-eye (AX = XB)")),
         ct_from_mr: Some(reg(&ct_from_mr, 0.9, "rigid mutual information")),
         camera_from_tracker: Some(reg(
             &rgbd::camera_from_tracker(&scenario),
@@ -871,6 +874,17 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
                 _ => scenario.room_from_ct(bone, seg.t0_ns) * seg.to.pose,
             };
             let target = scenario.room_from_ct(bone, seg.t0_ns).inverse() * room_from_target;
+            let in_base = scenario.world.room_from_base.inverse() * room_from_target;
+            let logged = if opts.timing.commands_in_base_frame {
+                in_base
+            } else {
+                target
+            };
+            let logged_mm: [f64; 3] = logged
+                .translation
+                .vector
+                .map(|v| (v * 1000.0).round() / 1000.0)
+                .into();
             let target_mm: [f64; 3] = target
                 .translation
                 .vector
@@ -882,7 +896,10 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
                 "femur"
             };
             let depth = (seg.motion == Motion::Cut).then(|| plane.map_or(0.0, |p| p.cut_depth_mm));
-            let mut fields = json!({"command": command, "bone": bone_name, "target_mm": target_mm});
+            let mut fields = json!({"command": command, "bone": bone_name, "target_mm": logged_mm});
+            if opts.timing.commands_in_base_frame {
+                fields["frame"] = json!("base");
+            }
             if let Some(p) = plane {
                 fields["plane"] = json!(p.id);
             }

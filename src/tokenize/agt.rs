@@ -378,17 +378,20 @@ mod tests {
                 target_mm: [-97.765, -25.535, -413.525],
                 plane: None,
                 purpose: None,
+                frame: Default::default(),
             },
             Command::Align {
                 bone: Bone::Femur,
                 plane: "distal_femur",
                 target_mm: [-97.953, -0.681, -393.345],
+                frame: Default::default(),
             },
             Command::Cut {
                 bone: Bone::Femur,
                 plane: "distal_femur",
                 depth_mm: 43.679,
                 target_mm: [0.0; 3],
+                frame: Default::default(),
             },
         ];
         for c in &cmds {
@@ -410,6 +413,7 @@ mod tests {
             target_mm: [200.0, 0.0, 0.0],
             plane: None,
             purpose: None,
+            frame: Default::default(),
         };
         let e = Action::from_command(&far, &a).unwrap_err();
         assert_eq!(e.field, "position_mm");

@@ -7,7 +7,7 @@ use crate::align::run::Aligned;
 use crate::align::timeline::{BladePlane, Timeline, blade_against_plane};
 use crate::error::Result;
 use crate::ingest::case_streams::{Case, Streams};
-use crate::ingest::console::ConsoleEvent;
+use crate::ingest::console::{ConsoleEvent, TargetFrame};
 use crate::ingest::preop::Preop;
 
 use super::agt::Action;
@@ -20,7 +20,7 @@ use super::tast::{
 use super::text::{KneeAnchor, OutOfRangeCounts};
 
 /// How a case is tokenized.
-#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct TokenizeOptions {
     /// PIT imaging options.
     pub pit: PitOptions,
@@ -28,6 +28,20 @@ pub struct TokenizeOptions {
     pub tast: TastOptions,
     /// Safety-mask tolerances.
     pub safety: SafetyLimits,
+    /// Oldest bone pose that puts a robot-base command target into the bone's CT frame,
+    /// ns before the command's step (default 100 ms).
+    pub max_command_pose_age_ns: i64,
+}
+
+impl Default for TokenizeOptions {
+    fn default() -> Self {
+        TokenizeOptions {
+            pit: Default::default(),
+            tast: Default::default(),
+            safety: Default::default(),
+            max_command_pose_age_ns: 100_000_000,
+        }
+    }
 }
 
 /// One issued motion command as an AGT target.
@@ -47,6 +61,9 @@ pub struct ActionRow {
     pub text: String,
     /// The value that did not fit, if any.
     pub out_of_range: Option<OutOfRange>,
+    /// Why a robot-base target could not be put into the bone's CT frame (no action).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub unconverted: Option<String>,
     /// Largest |dequantized − commanded| over the action's parameters, mm.
     pub quantization_error_mm: f64,
     /// Safety state before the action.
@@ -68,12 +85,20 @@ pub struct TokenQa {
     pub blade_far_steps: u64,
     /// Motion commands outside the grid (not placed).
     pub commands_outside_grid: usize,
+    /// Commands with a robot-base target that could not be put into the bone's CT frame
+    /// (the bone untracked around the command): no action, named in the action row.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub commands_unconverted: usize,
     /// Actions the safety mask does not admit.
     pub safety_violations: usize,
     /// Tokens of the PIT block.
     pub pit_tokens: usize,
     /// Mean tokens of a TAST block.
     pub tast_tokens_mean: f64,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 /// A tokenized case.
@@ -130,6 +155,46 @@ fn recent_blade(
     })
 }
 
+/// A command's robot-base target in its bone's CT frame at grid step `step`:
+/// `ct_from_tracker(bone, k) · tracker_from_base · target`, with the bone's pose at the
+/// latest tracked step at most `max_age_ns` before (or at) the command's step.
+fn base_target_in_ct(
+    cmd: &crate::ingest::console::Command,
+    timeline: &Timeline,
+    frames: &TastFrames,
+    tracker_from_base: Option<&crate::geom::Pose>,
+    step: usize,
+    max_age_ns: i64,
+) -> std::result::Result<crate::ingest::console::Command, String> {
+    let tracker_from_base =
+        tracker_from_base.ok_or("there is no robot_base_from_tracker to put it into the CT")?;
+    let at = timeline.grid.t(step);
+    let col = match cmd.bone() {
+        crate::ingest::case::Bone::Femur => &timeline.femur,
+        crate::ingest::case::Bone::Tibia => &timeline.tibia,
+    };
+    let k = (0..=step)
+        .rev()
+        .take_while(|&k| at - timeline.grid.t(k) <= max_age_ns)
+        .find(|&k| col.valid[k])
+        .ok_or_else(|| {
+            format!(
+                "the {} marker ({}) is not tracked within {:.0} ms before the command's step {step}, so the target cannot be put into its CT frame",
+                match cmd.bone() {
+                    crate::ingest::case::Bone::Femur => "femur",
+                    crate::ingest::case::Bone::Tibia => "tibia",
+                },
+                col.name,
+                max_age_ns as f64 * 1e-6
+            )
+        })?;
+    let ct_from_tracker = frames
+        .ct_from_tracker(timeline, cmd.bone(), k)
+        .ok_or("the bone pose is not valid")?;
+    let p = ct_from_tracker * tracker_from_base * nalgebra::Point3::from(cmd.target_mm());
+    Ok(cmd.in_ct([p.x, p.y, p.z]))
+}
+
 /// Tokenizes an aligned case.
 pub fn tokenize_case(
     case: &Case,
@@ -183,6 +248,18 @@ pub fn tokenize_case_with(
 
     let mut qa = TokenQa::default();
     let events = &streams.console.events;
+    // Robot-base targets go through the tracker: the given hand–eye calibration, else the
+    // one the motion-based calibration estimated.
+    let tracker_from_base = match &preop.registration.robot_base_from_tracker {
+        Some(t) => t.matrix.to_pose(1e-6).ok(),
+        None => aligned
+            .provenance
+            .motion
+            .robot_base_from_tracker
+            .to_pose(1e-6)
+            .ok(),
+    }
+    .map(|p| p.inverse());
     let placed: usize = timeline.command.iter().flatten().count();
     qa.commands_outside_grid = streams.console.commands().count() - placed;
     let mut actions = Vec::new();
@@ -194,8 +271,54 @@ pub fn tokenize_case_with(
         .filter_map(|(k, c)| c.map(|i| (k, i)))
     {
         let e = &events[idx as usize];
-        let ConsoleEvent::Command(cmd) = &e.event else {
+        let ConsoleEvent::Command(logged) = &e.event else {
             continue;
+        };
+        let converted;
+        let cmd = match logged.frame() {
+            TargetFrame::Ct => logged,
+            TargetFrame::Base => match base_target_in_ct(
+                logged,
+                timeline,
+                &frames,
+                tracker_from_base.as_ref(),
+                step,
+                options.max_command_pose_age_ns,
+            ) {
+                Ok(c) => {
+                    converted = c;
+                    &converted
+                }
+                Err(why) => {
+                    // No action: the row says why (console line, the untracked bone).
+                    qa.commands_unconverted += 1;
+                    actions.push(ActionRow {
+                        step,
+                        t_ns: e.t_ns,
+                        console_line: e.line,
+                        primitive: logged.verb(),
+                        action: None,
+                        text: String::new(),
+                        out_of_range: None,
+                        unconverted: Some(format!(
+                            "line {}: a target in the robot base frame: {why}",
+                            e.line
+                        )),
+                        quantization_error_mm: f64::NAN,
+                        state,
+                        admissible: admissible(
+                            state,
+                            timeline.phase_plane[step],
+                            None,
+                            timeline.blade_plane[step].as_ref(),
+                            plan,
+                            &options.safety,
+                        ),
+                        violation: None,
+                    });
+                    continue;
+                }
+            },
         };
         let adm = admissible(
             state,
@@ -247,6 +370,7 @@ pub fn tokenize_case_with(
             action,
             text,
             out_of_range: oor,
+            unconverted: None,
             quantization_error_mm: err,
             state: before,
             admissible: adm,

@@ -166,6 +166,11 @@ impl TastFrames {
         })
     }
 
+    /// `bone`'s CT frame from the tracker frame at step `k` (`None` when it is untracked).
+    pub fn ct_from_tracker(&self, t: &Timeline, bone: Bone, k: usize) -> Option<Pose> {
+        Some(self.tracker_from_ct(t, bone, k)?.inverse())
+    }
+
     /// The blade in `bone`'s CT frame at step `k` (`None` when either is untracked).
     pub fn ct_from_blade(&self, t: &Timeline, bone: Bone, k: usize) -> Option<Pose> {
         self.ct_from_blade_at(t, bone, k, k)
