@@ -316,8 +316,12 @@ fn robot_base_command_targets_give_the_actions_of_ct_targets() {
             unconverted += 1;
             continue;
         }
-        let decode = |r: &arthrocut::tokenize::run::ActionRow, p: &arthrocut::export::build::PreparedCase| {
-            r.action.unwrap().decode(Some(&p.tokens.anchor)).target_ct_mm
+        let decode = |r: &arthrocut::tokenize::run::ActionRow,
+                      p: &arthrocut::export::build::PreparedCase| {
+            r.action
+                .unwrap()
+                .decode(Some(&p.tokens.anchor))
+                .target_ct_mm
         };
         if let (Some(p), Some(q)) = (decode(x, &ct), decode(y, &b)) {
             for k in 0..3 {

@@ -968,6 +968,8 @@ pub fn fit_output_edges_with_priors(
         let (u, y) = f.point((t, r));
         (u, y, sd.max(1.0))
     });
+    // Σ ln min(a, p) over the edges: the scale the products above are taken relative to.
+    let log_scale: f64 = obs.iter().map(|&(_, _, p)| a.min(p).ln()).sum();
     const G: usize = 128;
     let mut cells = Vec::with_capacity(G * G);
     for i in 0..G {
@@ -978,14 +980,24 @@ pub fn fit_output_edges_with_priors(
             if let Some((u, y, sd)) = offset_prior {
                 ll -= 0.5 * ((c + b * u - y) / sd).powi(2);
             }
-            for &(u, y, p) in &obs {
+            // Σ ln d as ln of products of 16 factors in (0, 1] (d / a_p, the ln of the
+            // scale added once): one logarithm per 16 edges instead of one per edge.
+            let mut prod = 1.0f64;
+            for (i, &(u, y, p)) in obs.iter().enumerate() {
                 let x = c + b * u - y;
                 let d = x.min(a).min(p).min(a + p - x);
                 if d <= 0.0 {
                     ll = f64::NEG_INFINITY;
                     break;
                 }
-                ll += d.ln();
+                prod *= d / a.min(p);
+                if i % 16 == 15 {
+                    ll += prod.ln();
+                    prod = 1.0;
+                }
+            }
+            if ll.is_finite() {
+                ll += prod.ln() + log_scale;
             }
             if ll.is_finite() {
                 cells.push((c, b, ll));

@@ -18,6 +18,9 @@ pub struct LatencyOptions {
     pub min_motion_deg: f64,
     /// Smallest peak correlation accepted (default 0.8).
     pub min_correlation: f64,
+    /// Refine to 1 ms and measure the spread over quarters (default); `false` stops at the
+    /// 10 ms level with a parabolic peak (a seed for the motion-based calibration).
+    pub fine: bool,
 }
 
 impl Default for LatencyOptions {
@@ -26,6 +29,7 @@ impl Default for LatencyOptions {
             search_ns: 500_000_000,
             min_motion_deg: 90.0,
             min_correlation: 0.8,
+            fine: true,
         }
     }
 }
@@ -241,6 +245,38 @@ pub fn estimate_latency(
     if coarse_step > 10_000_000 {
         let (mid, _, _) = search(10_000_000, coarse_lag, 2 * coarse_step)?;
         coarse_lag = best(&mid).ok_or("no overlap at any lag")?.0;
+    }
+    if !options.fine {
+        let (mid, _, _) = search(10_000_000, coarse_lag, 30_000_000)?;
+        let (lag, peak) = best(&mid).ok_or("no overlap at any lag")?;
+        if peak < options.min_correlation {
+            return Err(format!(
+                "the angular speeds correlate only {peak:.3} at the best lag (at least {} needed): the streams may not show the same motion",
+                options.min_correlation
+            ));
+        }
+        // The parabola through the 10 ms neighbours, in 10 ms units.
+        let refine10 = {
+            let i = mid.iter().position(|p| p.0 == lag).unwrap_or(0);
+            if i == 0 || i + 1 >= mid.len() {
+                0
+            } else {
+                let (ym, y0, yp) = (mid[i - 1].1, mid[i].1, mid[i + 1].1);
+                let den = ym - 2.0 * y0 + yp;
+                if den < 0.0 && den.is_finite() {
+                    ((0.5 * (ym - yp) / den).clamp(-0.5, 0.5) * 1e7).round() as i64
+                } else {
+                    0
+                }
+            }
+        };
+        return Ok(LatencyEstimate {
+            latency_ns: lag + refine10,
+            peak_correlation: peak,
+            uncertainty_ns: 5_000_000,
+            motion_deg,
+            coarse_curve: coarse,
+        });
     }
     let (fine, a, b) = search(1_000_000, coarse_lag, 15_000_000)?;
     let (mut lag, peak) = best(&fine).ok_or("no overlap at any fine lag")?;

@@ -254,8 +254,8 @@ struct Accum {
     sum_r2: f64,
 }
 
-/// One tracker sample's residual and Jacobian, whitened. `time_only`: only the first two
-/// columns are filled.
+/// One tracker sample: its timestamp and `tracker_from_ee_marker`.
+#[derive(Clone)]
 struct Sample {
     t_dev: i64,
     e: Pose,
@@ -270,9 +270,10 @@ struct Problem<'a> {
 }
 
 impl Problem<'_> {
-    /// Residuals and Jacobians at `s` over the samples in `range` (device ns), Huber-weighted
-    /// at `huber` whitened units.
-    fn accumulate(&self, s: &State, range: Option<(i64, i64)>, huber: f64) -> Accum {
+    /// Residuals and Jacobians at `s` over `samples`, Huber-weighted at `huber` whitened
+    /// units. `full`: all 14 unknowns; else only the time map's two columns are computed (the
+    /// rest of `h` and `g` stays zero), several times cheaper.
+    fn accumulate(&self, s: &State, samples: &[Sample], huber: f64, full: bool) -> Accum {
         let mut a = Accum {
             h: SMatrix::zeros(),
             g: SVector::zeros(),
@@ -287,64 +288,65 @@ impl Problem<'_> {
             max_gap_ns: self.max_gap_ns,
         };
         let epoch = s.map.device_epoch_ns;
-        for smp in &self.samples {
-            if let Some((lo, hi)) = range
-                && (smp.t_dev < lo || smp.t_dev >= hi)
-            {
-                continue;
-            }
+        // The marker predicted from the robot, in the tracker frame.
+        let tracker_from_base = s.base_from_tracker.inverse();
+        let rx_t = tracker_from_base.rotation.to_rotation_matrix().into_inner();
+        let y_t = s.blade_from_marker.translation.vector;
+        let (wt, wr) = (1.0 / self.sigma_t, 1.0 / self.sigma_r);
+        for smp in samples {
             let t = s.map.to_reference(smp.t_dev);
             let Some(r) = cur.at(t) else {
                 continue;
             };
-            // The marker predicted from the robot, in the tracker frame.
-            let tracker_from_base = s.base_from_tracker.inverse();
-            let rx_t = tracker_from_base.rotation.to_rotation_matrix().into_inner();
-            let r_b = r.r.to_rotation_matrix().into_inner();
-            let y_t = s.blade_from_marker.translation.vector;
-            let q = r.p + r.r * y_t; // marker origin in the base frame
+            let arm = r.r * y_t;
+            let q = r.p + arm; // marker origin in the base frame
             let pred_t = tracker_from_base * nalgebra::Point3::from(q);
             let pred_r = tracker_from_base.rotation * r.r * s.blade_from_marker.rotation;
             let rt = smp.e.translation.vector - pred_t.coords;
             let rr = (smp.e.rotation * pred_r.inverse()).scaled_axis();
             let tau = (smp.t_dev - epoch) as f64 * 1e-9;
-            let dq_dt = r.v + r.w.cross(&(r.r * y_t));
-            let dt_t = -(rx_t * dq_dt);
-            let dt_r = -(rx_t * r.w);
-            let mut j = Jac::zeros();
-            for k in 0..3 {
-                j[(k, 0)] = dt_t[k];
-                j[(k, 1)] = dt_t[k] * tau;
-                j[(k + 3, 0)] = dt_r[k];
-                j[(k + 3, 1)] = dt_r[k] * tau;
-            }
-            // robot_base_from_tracker ← exp(φ, ρ) · it (base frame).
-            j.fixed_view_mut::<3, 3>(0, 2)
-                .copy_from(&(-(rx_t * skew3(&q))));
-            j.fixed_view_mut::<3, 3>(0, 5).copy_from(&rx_t);
-            j.fixed_view_mut::<3, 3>(3, 2).copy_from(&rx_t);
-            // blade_from_ee_marker ← exp(α, β) · it (blade frame).
-            let rxb = rx_t * r_b;
-            j.fixed_view_mut::<3, 3>(0, 8)
-                .copy_from(&(rxb * skew3(&y_t)));
-            j.fixed_view_mut::<3, 3>(0, 11).copy_from(&(-rxb));
-            j.fixed_view_mut::<3, 3>(3, 8).copy_from(&(-rxb));
+            let dt_t = -(rx_t * (r.v + r.w.cross(&arm))) * wt;
+            let dt_r = -(rx_t * r.w) * wr;
             let mut res = SVector::<f64, 6>::zeros();
-            for k in 0..3 {
-                res[k] = rt[k] / self.sigma_t;
-                res[k + 3] = rr[k] / self.sigma_r;
-            }
-            for k in 0..14 {
-                for row in 0..3 {
-                    j[(row, k)] /= self.sigma_t;
-                    j[(row + 3, k)] /= self.sigma_r;
-                }
-            }
+            res.fixed_rows_mut::<3>(0).copy_from(&(rt * wt));
+            res.fixed_rows_mut::<3>(3).copy_from(&(rr * wr));
             let e2 = res.norm_squared();
             let e = e2.sqrt();
             let w = if e <= huber { 1.0 } else { huber / e };
-            a.h += j.transpose() * j * w;
-            a.g += j.transpose() * res * w;
+            if full {
+                let mut j = Jac::zeros();
+                j.fixed_view_mut::<3, 1>(0, 0).copy_from(&dt_t);
+                j.fixed_view_mut::<3, 1>(0, 1).copy_from(&(dt_t * tau));
+                j.fixed_view_mut::<3, 1>(3, 0).copy_from(&dt_r);
+                j.fixed_view_mut::<3, 1>(3, 1).copy_from(&(dt_r * tau));
+                // robot_base_from_tracker ← exp(φ, ρ) · it (base frame).
+                j.fixed_view_mut::<3, 3>(0, 2)
+                    .copy_from(&(-(rx_t * skew3(&q)) * wt));
+                j.fixed_view_mut::<3, 3>(0, 5).copy_from(&(rx_t * wt));
+                j.fixed_view_mut::<3, 3>(3, 2).copy_from(&(rx_t * wr));
+                // blade_from_ee_marker ← exp(α, β) · it (blade frame).
+                let rxb = rx_t * r.r.to_rotation_matrix().into_inner();
+                j.fixed_view_mut::<3, 3>(0, 8)
+                    .copy_from(&(rxb * skew3(&y_t) * wt));
+                j.fixed_view_mut::<3, 3>(0, 11).copy_from(&(-rxb * wt));
+                j.fixed_view_mut::<3, 3>(3, 8).copy_from(&(-rxb * wr));
+                a.h += j.tr_mul(&j) * w;
+                a.g += j.tr_mul(&res) * w;
+            } else {
+                let mut j = SMatrix::<f64, 6, 2>::zeros();
+                j.fixed_view_mut::<3, 1>(0, 0).copy_from(&dt_t);
+                j.fixed_view_mut::<3, 1>(0, 1).copy_from(&(dt_t * tau));
+                j.fixed_view_mut::<3, 1>(3, 0).copy_from(&dt_r);
+                j.fixed_view_mut::<3, 1>(3, 1).copy_from(&(dt_r * tau));
+                let h2 = j.tr_mul(&j) * w;
+                let g2 = j.tr_mul(&res) * w;
+                for r in 0..2 {
+                    a.g[r] += g2[r];
+                    for c in 0..2 {
+                        a.h[(r, c)] += h2[(r, c)];
+                    }
+                }
+            }
             a.chi2 += e2;
             a.sum_t2 += rt.norm_squared();
             a.sum_r2 += rr.norm_squared();
@@ -353,49 +355,59 @@ impl Problem<'_> {
         a
     }
 
-    /// Gauss–Newton on the time map only (`free = 2`) or on all 14 unknowns.
-    fn solve(&self, s: &mut State, free: usize, iterations: usize) -> Option<Accum> {
+    /// Gauss–Newton over `samples` on the time map only (`full = false`) or on all 14
+    /// unknowns, until a step moves the map by less than 0.2 µs over the samples' span.
+    fn solve(
+        &self,
+        s: &mut State,
+        samples: &[Sample],
+        full: bool,
+        iterations: usize,
+    ) -> Option<Accum> {
         let mut huber = 1e9;
+        let half_span_s = samples
+            .first()
+            .zip(samples.last())
+            .map_or(0.0, |(a, b)| (b.t_dev - a.t_dev) as f64 * 0.5e-9);
         for it in 0..iterations {
-            let a = self.accumulate(s, None, huber);
+            let a = self.accumulate(s, samples, huber, full);
             if a.n < 50 {
                 return None;
             }
             // Robust scale: after the first pass, Huber at 3 rms of the whitened norms.
             let rms = (a.chi2 / a.n as f64).sqrt();
             huber = 3.0 * rms.max(1e-9);
-            let mut h = a.h;
-            // Weak damping of the calibration corrections (1 m, 60°): only directions the
-            // motion cannot see stay put.
-            for k in 2..14 {
-                let sigma = if (2..5).contains(&k) || (8..11).contains(&k) {
-                    1.0
-                } else {
-                    1000.0
-                };
-                h[(k, k)] += 1.0 / (sigma * sigma);
-            }
-            let delta = if free == 2 {
-                let hh = h.fixed_view::<2, 2>(0, 0).into_owned();
+            let delta = if full {
+                let mut h = a.h;
+                // Weak damping of the calibration corrections (1 rad, 1 m): only directions
+                // the motion cannot see stay put.
+                for k in 2..14 {
+                    let sigma = if (2..5).contains(&k) || (8..11).contains(&k) {
+                        1.0
+                    } else {
+                        1000.0
+                    };
+                    h[(k, k)] += 1.0 / (sigma * sigma);
+                }
+                h.cholesky()?.solve(&-a.g)
+            } else {
+                let hh = a.h.fixed_view::<2, 2>(0, 0).into_owned();
                 let gg = a.g.fixed_rows::<2>(0).into_owned();
                 let d = hh.try_inverse()? * -gg;
-                let mut full = SVector::<f64, 14>::zeros();
-                full[0] = d[0];
-                full[1] = d[1];
-                full
-            } else {
-                h.cholesky()?.solve(&-a.g)
+                let mut all = SVector::<f64, 14>::zeros();
+                all[0] = d[0];
+                all[1] = d[1];
+                all
             };
             apply(s, &delta);
-            let small = delta[0].abs() < 1e-7
-                && delta[1].abs() < 1e-10
-                && delta.fixed_rows::<12>(2).norm() < 1e-7;
-            if small && it >= 2 {
+            let moved_s = delta[0].abs() + delta[1].abs() * half_span_s;
+            let small = moved_s < 2e-7 && (!full || delta.fixed_rows::<12>(2).norm() < 1e-6);
+            if small && it >= 1 {
                 break;
             }
         }
         // The accumulation at the final state, for statistics.
-        let a = self.accumulate(s, None, huber);
+        let a = self.accumulate(s, samples, huber, full);
         (a.n >= 50).then_some(a)
     }
 }
@@ -460,7 +472,15 @@ pub fn calibrate(
         .iter()
         .map(|&t| initial.to_reference(t))
         .collect();
-    let robot_valid = vec![true; robot.t_ns.len()];
+    // The seed needs a 10 ms grid at most: the robot thinned to samples ≥ 8 ms apart.
+    let thin = {
+        let n = robot.t_ns.len() as i64;
+        let period = (robot.t_ns[robot.t_ns.len() - 1] - robot.t_ns[0]) / (n - 1).max(1);
+        (8_000_000 / period.max(1)).max(1) as usize
+    };
+    let robot_t_thin: Vec<i64> = robot.t_ns.iter().step_by(thin).copied().collect();
+    let robot_r_thin: Vec<[f64; 4]> = robot.rotation_wxyz.iter().step_by(thin).copied().collect();
+    let robot_valid = vec![true; robot_t_thin.len()];
     let overlap_guess = (t_guess[n - 1].min(robot.t_ns[robot.t_ns.len() - 1])
         - t_guess[0].max(robot.t_ns[0]))
     .max(0);
@@ -478,14 +498,15 @@ pub fn calibrate(
             rotation_wxyz: tracker.rotation_wxyz,
         },
         &RotationSignal {
-            t_ns: robot.t_ns,
+            t_ns: &robot_t_thin,
             valid: &robot_valid,
-            rotation_wxyz: robot.rotation_wxyz,
+            rotation_wxyz: &robot_r_thin,
         },
         &LatencyOptions {
             search_ns,
             min_motion_deg: 20.0,
             min_correlation: 0.5,
+            fine: false,
         },
     )
     .map_err(|why| {
@@ -577,21 +598,28 @@ pub fn calibrate(
         blade_from_marker: *blade_from_ee_marker,
     };
     // Time only, with the transforms as given (or as first estimated).
+    let all = &problem.samples[..];
     let a_given = problem
-        .solve(&mut state, 2, 30)
+        .solve(&mut state, all, false, 30)
         .ok_or("too few tracker samples overlap the robot log at the seeded time")?;
     let given_rms = (a_given.sum_t2 / a_given.n as f64).sqrt();
     let mut a_final = a_given;
     if options.fit_calibration {
-        // Time and both transforms; twice, the second from the first's robust scale.
-        if let Some(a) = problem.solve(&mut state, 14, 40) {
+        // Time and both transforms on at most 4,000 strided samples (the 12 transform
+        // unknowns need far fewer than the time), then the time again on all of them.
+        let k = all.len().div_ceil(4_000).max(1);
+        let strided: Vec<Sample> = all.iter().step_by(k).cloned().collect();
+        if problem.solve(&mut state, &strided, true, 30).is_some()
+            && let Some(a) = problem.solve(&mut state, all, false, 30)
+        {
             a_final = a;
         }
     }
     let n_used = a_final.n;
     let dof = (6 * n_used).saturating_sub(14).max(1) as f64;
     let scale2 = (a_final.chi2 / dof).max(1e-12);
-    let cov = a_final.h.try_inverse().unwrap_or_else(SMatrix::zeros);
+    let h2 = a_final.h.fixed_view::<2, 2>(0, 0).into_owned();
+    let cov = h2.try_inverse().unwrap_or_else(SMatrix::zeros);
     let formal_offset_ns = (cov[(0, 0)] * scale2).max(0.0).sqrt() * 1e9;
     let formal_skew_ppm = (cov[(1, 1)] * scale2).max(0.0).sqrt() * 1e6;
 
@@ -605,12 +633,16 @@ pub fn calibrate(
     let win = options.window_ns.max(1_000_000_000);
     while lo < d1 {
         let hi = (lo + win).min(d1 + 1);
+        let (i0, i1) = (
+            all.partition_point(|s| s.t_dev < lo),
+            all.partition_point(|s| s.t_dev < hi),
+        );
         let mut shift = 0.0f64;
         let mut probe = state;
         let mut info = 0.0;
         let mut cnt = 0;
-        for _ in 0..3 {
-            let a = problem.accumulate(&probe, Some((lo, hi)), 3.0 * scale2.sqrt());
+        for _ in 0..2 {
+            let a = problem.accumulate(&probe, &all[i0..i1], 3.0 * scale2.sqrt(), false);
             if a.n < 20 || a.h[(0, 0)] <= 0.0 {
                 cnt = 0;
                 break;

@@ -840,7 +840,10 @@ mod tests {
             panic!()
         };
         let ct = c.in_ct([4.0, 5.0, 6.0]);
-        assert_eq!((ct.frame(), ct.target_mm()), (TargetFrame::Ct, [4.0, 5.0, 6.0]));
+        assert_eq!(
+            (ct.frame(), ct.target_mm()),
+            (TargetFrame::Ct, [4.0, 5.0, 6.0])
+        );
         assert_eq!((ct.verb(), ct.bone()), ("MOVE", Bone::Femur));
     }
 
