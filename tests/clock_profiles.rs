@@ -6,6 +6,8 @@
 //! `--streams-only` small case (2.5 min of tracking, robot and console), generated in
 //! parallel by the library.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use arthrocut::align::clock::{ClockFitOptions, Evidence};
@@ -454,4 +456,55 @@ fn a_wrong_hand_eye_calibration_is_detected_with_its_residual() {
         );
         assert!(err < 500_000, "{err} ns");
     }
+}
+
+/// The separately logged setup builds end to end from the CLI with no sync event, and the
+/// uncertainty gate refuses a fit over `clock.max_uncertainty_ms` unless the user opts in,
+/// which the manifest records and the QA flags name.
+#[test]
+fn a_separately_logged_case_builds_and_the_uncertainty_gate_needs_an_opt_in() {
+    let tmp = common::tempdir();
+    let case = tmp.path().join("case");
+    common::synth_tiny(
+        &case,
+        &["--evidence", "separate", "--robot-log-latency-ms", "1"],
+    );
+    let console = std::fs::read_to_string(case.join("console/console.jsonl")).unwrap();
+    assert!(!console.contains(r#""type":"sync""#));
+    let ds = tmp.path().join("ds");
+    let (c, d) = (case.to_str().unwrap(), ds.to_str().unwrap());
+    let r = common::arthrocut(&["build", c, "--out", d]);
+    assert!(r.ok, "{}", r.stderr);
+    let id = Case::open(&case).unwrap().manifest.case_id;
+    let record = std::fs::read_to_string(ds.join(format!("cases/{id}.json"))).unwrap();
+    assert!(record.contains(r#""evidence": "motion""#), "{record}");
+    let v = common::arthrocut(&["validate", d]);
+    assert!(v.ok, "{}{}", v.stdout, v.stderr);
+
+    // A limit no fit can meet: refused, naming the setting and the flag.
+    let toml = case.join("case.toml");
+    let text = std::fs::read_to_string(&toml).unwrap();
+    let strict = text.replace("[clock]\n", "[clock]\nmax_uncertainty_ms = 0.000001\n");
+    assert_ne!(strict, text);
+    std::fs::write(&toml, strict).unwrap();
+    let ds2 = tmp.path().join("ds2");
+    let d2 = ds2.to_str().unwrap();
+    let r = common::arthrocut(&["build", c, "--out", d2]);
+    assert!(!r.ok);
+    assert!(
+        r.stderr.contains("too uncertain")
+            && r.stderr.contains("clock.max_uncertainty_ms")
+            && r.stderr.contains("--accept-uncertain-clocks"),
+        "{}",
+        r.stderr
+    );
+    let r = common::arthrocut(&["build", c, "--out", d2, "--accept-uncertain-clocks"]);
+    assert!(r.ok, "{}", r.stderr);
+    let manifest = std::fs::read_to_string(ds2.join("manifest.json")).unwrap();
+    assert!(
+        manifest.contains(r#""accept_uncertain_clocks": true"#),
+        "{manifest}"
+    );
+    let record = std::fs::read_to_string(ds2.join(format!("cases/{id}.json"))).unwrap();
+    assert!(record.contains("clock_uncertainty_accepted"), "{record}");
 }

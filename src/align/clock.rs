@@ -1100,7 +1100,8 @@ pub fn fit_clocks_with(
         Ok(f) => fits.push(f),
         Err(why) => pending.push(("tracker".to_string(), why)),
     }
-    let arrivals = robot_arrivals(streams);
+    let host = host_unix_to_reference(case, &streams.console);
+    let arrivals = robot_arrivals(streams, &host);
     let robot = match &streams.robot {
         Some(r) => Some(fit_robot(r, &streams.console, "robot", &arrivals, opts)?),
         None => None,
@@ -1114,11 +1115,15 @@ pub fn fit_clocks_with(
             robot.as_ref(),
             &streams.console,
             &arrivals,
+            &host,
             opts,
         )?);
     }
     if let Some((index, _)) = &streams.rgbd {
-        fits.push(fit_camera(index, opts)?);
+        let off = host
+            .as_ref()
+            .map_err(|why| Error::invalid(&index.source, format!("camera clock: {why}")))?;
+        fits.push(fit_camera(index, *off, opts)?);
     }
     Ok(ClockFits {
         reference: reference.into(),
@@ -1132,19 +1137,48 @@ pub fn fit_clocks_with(
 /// joint-state message of the case's MCAP robot log, when it is stamped with `header.stamp`
 /// (the controller clock, the same as the RTDE log's); the MCAP reader keeps them beside the
 /// stamps. `Err` holds why there are none, for the notes.
-fn robot_arrivals(streams: &Streams) -> std::result::Result<Vec<(i64, i64)>, String> {
+/// How much the host's Unix time (RGB-D and MCAP arrival stamps) is ahead of the reference
+/// clock: 0 when the console logs Unix time (`clock.console_clock = "unix"`, the default);
+/// the `case_start` event's `unix_ns − t_ns` when it logs the host's monotonic clock. `Err`
+/// says why it is unknown.
+fn host_unix_to_reference(case: &Case, console: &ConsoleLog) -> std::result::Result<i64, String> {
+    if case.manifest.clock.console_clock.as_deref() != Some("monotonic") {
+        return Ok(0);
+    }
+    console
+        .events
+        .iter()
+        .find_map(|e| match e.event {
+            ConsoleEvent::CaseStart {
+                unix_ns: Some(u), ..
+            } => Some(u - e.t_ns),
+            _ => None,
+        })
+        .ok_or_else(|| {
+            format!(
+                "the console is on a monotonic clock (clock.console_clock) and {} has no case_start event with `unix_ns`, so host arrival times (Unix) cannot be placed on it",
+                console.source.display()
+            )
+        })
+}
+
+fn robot_arrivals(
+    streams: &Streams,
+    host: &std::result::Result<i64, String>,
+) -> std::result::Result<Vec<(i64, i64)>, String> {
     let Some(mcap) = &streams.robot_mcap else {
         return Err("no MCAP robot log".into());
     };
     if mcap.time_source != Some(TimeSource::HeaderStamp) || mcap.arrival_ns.is_empty() {
         return Err("the MCAP robot log is not stamped with header.stamp".into());
     }
+    let off = *host.as_ref().map_err(|e| e.clone())?;
     Ok(mcap
         .t_dev_ns
         .iter()
         .zip(&mcap.arrival_ns)
         .filter(|(s, _)| **s != 0)
-        .map(|(&s, &a)| (s, a))
+        .map(|(&s, &a)| (s, a - off))
         .collect())
 }
 
@@ -1823,6 +1857,7 @@ fn fit_robot_mcap(
     robot: Option<&ClockFit>,
     console: &ConsoleLog,
     arrivals: &std::result::Result<Vec<(i64, i64)>, String>,
+    host: &std::result::Result<i64, String>,
     opts: &ClockFitOptions,
 ) -> Result<ClockFit> {
     let span_of = |r: &RobotStream| {
@@ -1833,12 +1868,19 @@ fn fit_robot_mcap(
     };
     match (mcap.time_source, robot) {
         (Some(TimeSource::LogTime), _) => {
+            let off = *host
+                .as_ref()
+                .map_err(|why| Error::invalid(&mcap.source, format!("robot_mcap clock: {why}")))?;
             let mut f = ClockFit::new(
                 "robot_mcap",
                 Evidence::Reference,
                 FitMethod::Identity,
                 &LineFit {
-                    model: ClockModel::IDENTITY,
+                    model: ClockModel {
+                        device_epoch_ns: 0,
+                        reference_epoch_ns: -off,
+                        skew_ppm: 0.0,
+                    },
                     pairs: 0,
                     inliers: 0,
                     residual_rms_ns: 0.0,
@@ -1883,7 +1925,7 @@ fn fit_robot_mcap(
 /// The camera hardware clock from `(hw_timestamp, arrival − min delay)` pairs: the lower
 /// envelope (arrival = capture + a positive transport delay). Hardware timestamps that wrap
 /// at `camera_timestamp_modulus_ns` are unwrapped; any other backwards step is an error.
-fn fit_camera(index: &RgbdIndex, opts: &ClockFitOptions) -> Result<ClockFit> {
+fn fit_camera(index: &RgbdIndex, host_off: i64, opts: &ClockFitOptions) -> Result<ClockFit> {
     let path = index.source.as_path();
     let raw: Vec<i64> = index.frames.iter().map(|f| f.t_dev_ns).collect();
     let backwards = |e: BackwardsError| {
@@ -1904,7 +1946,12 @@ fn fit_camera(index: &RgbdIndex, opts: &ClockFitOptions) -> Result<ClockFit> {
     let pairs: Vec<(i64, i64)> = t_dev
         .iter()
         .zip(&index.frames)
-        .map(|(&t, f)| (t, f.arrival_ns - opts.camera_min_arrival_delay_ns))
+        .map(|(&t, f)| {
+            (
+                t,
+                f.arrival_ns - host_off - opts.camera_min_arrival_delay_ns,
+            )
+        })
         .collect();
     let what = "the hardware/arrival timestamp pairs";
     if pairs.len() < opts.min_pairs {
@@ -2355,6 +2402,40 @@ mod tests {
                 && e.contains("robot clock: no evidence")
                 && e.contains("0 robot sync events")
                 && e.contains("no MCAP robot log"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_console_on_a_monotonic_clock_is_placed_by_its_case_start() {
+        // The same case with the console 1.7e18 ns behind (since boot): every fit moves with
+        // it once case_start says the host's Unix time; without that, arrivals are refused.
+        let (case, streams, _) = open(&fixture());
+        let unix = fit_clocks(&streams, &case).unwrap();
+        let (mut case, mut streams, _) = open(&fixture());
+        case.manifest.clock.console_clock = Some("monotonic".into());
+        let boot = 1_772_000_000_000_000_000i64;
+        for e in &mut streams.console.events {
+            e.t_ns -= boot;
+            if let ConsoleEvent::CaseStart { unix_ns, .. } = &mut e.event {
+                *unix_ns = Some(e.t_ns + boot);
+            }
+        }
+        let mono = fit_clocks(&streams, &case).unwrap();
+        for stream in ["robot", "robot_mcap", "camera"] {
+            let (a, b) = (unix.get(stream).unwrap(), mono.get(stream).unwrap());
+            let t = a.device_span_ns[0] / 2 + a.device_span_ns[1] / 2;
+            let d = a.model.to_reference(t) - boot - b.model.to_reference(t);
+            assert!(d.abs() <= 2, "{stream}: {d} ns");
+        }
+        for e in &mut streams.console.events {
+            if let ConsoleEvent::CaseStart { unix_ns, .. } = &mut e.event {
+                *unix_ns = None;
+            }
+        }
+        let e = fit_clocks(&streams, &case).unwrap_err().to_string();
+        assert!(
+            e.contains("frames.csv") && e.contains("monotonic") && e.contains("unix_ns"),
             "{e}"
         );
     }

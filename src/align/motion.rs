@@ -485,12 +485,7 @@ pub fn calibrate(
         - t_guess[0].max(robot.t_ns[0]))
     .max(0);
     // The search cannot exceed a quarter of the overlap (the correlation needs most of it).
-    let search_ns = options
-        .search_ns
-        .min(
-            (t_guess[n - 1] - t_guess[0]).min(robot.t_ns[robot.t_ns.len() - 1] - robot.t_ns[0]) / 4,
-        )
-        .max(200_000_000);
+    let search_ns = options.search_ns.min(overlap_guess / 4).max(200_000_000);
     let seed = estimate_latency(
         &RotationSignal {
             t_ns: &t_guess,

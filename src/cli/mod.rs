@@ -62,7 +62,7 @@ pub enum Command {
         #[arg(long, value_enum, default_value_t = synth::MotionPace::Normal)]
         pace: synth::MotionPace,
         /// Tracker noise `MM,DEG` (default 0.1,0.03).
-        #[arg(long, value_delimiter = ',', num_args = 2)]
+        #[arg(long, value_delimiter = ',')]
         tracker_noise: Option<Vec<f64>>,
         /// Write only the streams: no CT, MR or RGB-D (for clock sweeps; cannot be built).
         #[arg(long)]
@@ -286,6 +286,11 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             commands_in_base_frame,
             force,
         } => {
+            let tracker_noise = match tracker_noise.as_deref() {
+                None => None,
+                Some(&[mm, deg]) if mm >= 0.0 && deg >= 0.0 => Some([mm, deg]),
+                Some(v) => anyhow::bail!("--tracker-noise {v:?}: give MM,DEG, both ≥ 0"),
+            };
             if force && out.exists() {
                 std::fs::remove_dir_all(&out)
                     .with_context(|| format!("removing {}", out.display()))?;
@@ -300,7 +305,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
                     robot_log_latency_ns: (robot_log_latency_ms * 1e6).round() as i64,
                     max_skew_ppm,
                     pace,
-                    tracker_noise: tracker_noise.map(|v| [v[0], v[1]]),
+                    tracker_noise,
                     commands_in_base_frame,
                 },
                 streams_only,
@@ -729,36 +734,49 @@ fn build(
 
 fn inspect(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
     let case = Case::open(dir)?;
-    let preop = crate::ingest::preop::read_preop(&case, &Default::default())?;
+    let files = &case.manifest.files;
+    // The imaging when there is a CT; the streams and clocks need only plan and registration.
+    let preop = if files.ct_dicom.is_some() || files.ct_nifti.is_some() {
+        Some(crate::ingest::preop::read_preop(
+            &case,
+            &Default::default(),
+        )?)
+    } else {
+        None
+    };
+    let (plan, registration) = match &preop {
+        Some(p) => (p.plan.clone(), p.registration.clone()),
+        None => crate::ingest::preop::read_plan_and_registration(&case, &Default::default())?,
+    };
     let streams = read_streams(&case)?;
     let stats = streams.stats();
     // The align stage's estimates (clock fits, latency, grid); a failure is reported, since
     // inspect's job is to show what is wrong.
-    let aligned = crate::align::run::align_case(
-        &case,
-        &streams,
-        &preop.plan,
-        &preop.registration,
-        &Default::default(),
-    );
+    let aligned =
+        crate::align::run::align_case(&case, &streams, &plan, &registration, &Default::default());
     let align_json = match &aligned {
         Ok(a) => serde_json::json!({
             "clocks": a.provenance.clocks,
             "latency": a.provenance.latency,
+            "motion": a.provenance.motion,
             "grid": a.timeline.grid,
         }),
         Err(e) => serde_json::json!({ "error": e.to_string() }),
     };
-    let volumes: Vec<_> = std::iter::once(&preop.ct)
-        .chain(preop.mr.as_ref())
+    let volumes: Vec<_> = preop
+        .iter()
+        .flat_map(|p| std::iter::once(&p.ct).chain(p.mr.as_ref()))
         .map(|v| v.summary())
         .collect();
+    let mr_status = preop
+        .as_ref()
+        .map_or(crate::ingest::preop::MrStatus::Absent, |p| p.mr_status);
     if json {
         let v = serde_json::json!({
             "case_id": case.manifest.case_id,
             "knee_side": case.manifest.knee_side,
             "volumes": volumes,
-            "mr": preop.mr_status,
+            "mr": mr_status,
             "tracking_format": streams.tracking_format,
             "streams": stats,
             "align": align_json,
@@ -775,17 +793,25 @@ fn inspect(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
     for v in &volumes {
         print!("{v}");
     }
+    if preop.is_none() {
+        println!("no CT (files.ct_dicom / ct_nifti): streams and clocks only; build needs the CT");
+    }
     println!(
-        "MR: {}; plan: {} planes, {} landmarks inside the CT",
-        match preop.mr_status {
+        "MR: {}; plan: {} planes, {} landmarks{}",
+        match mr_status {
             crate::ingest::preop::MrStatus::Absent => "none",
             crate::ingest::preop::MrStatus::Registered =>
                 "Registered (ct_from_mr in registration.json)",
             crate::ingest::preop::MrStatus::Unregistered =>
                 "Unregistered (no ct_from_mr in registration.json: reported, not fused)",
         },
-        preop.plan.planes.len(),
-        preop.plan.landmarks.len()
+        plan.planes.len(),
+        plan.landmarks.len(),
+        if preop.is_some() {
+            " inside the CT"
+        } else {
+            ""
+        }
     );
     println!(
         "{:<32} {:>8} {:>9} {:>9} {:>11} {:>5} {:>5}  statuses / notes",
@@ -835,14 +861,31 @@ fn inspect(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
                 );
             }
             let l = &a.provenance.latency;
+            let m = &a.provenance.motion;
             println!(
-                "tracker latency vs robot: {:.1} ms (peak correlation {:.3}, {:.0}° of motion); grid: {} steps of {} ms",
+                "tracker latency: {:.3} ± {:.3} ms (motion calibration: {} samples, marker residual {:.3} mm / {:.3}°, {} windows, {:.1} µs rms shift; seed correlation {:.3}); grid: {} steps of {} ms",
                 l.latency_ns as f64 * 1e-6,
+                l.uncertainty_ns as f64 * 1e-6,
+                m.samples,
+                m.residual_rms_mm,
+                m.residual_rms_deg,
+                m.windows.len(),
+                m.window_rms_ns * 1e-3,
                 l.peak_correlation,
-                l.motion_deg,
                 a.timeline.grid.len,
                 a.timeline.grid.step_ns / 1_000_000
             );
+            if let Some(c) = &m.check {
+                println!(
+                    "registration against the motion: robot_base_from_tracker off by {:.2} mm / {:.3}°, blade_from_ee_marker by {:.2} mm / {:.3}° (marker residual {:.3} mm as given, {:.3} mm fitted)",
+                    c.base_correction_mm,
+                    c.base_correction_deg,
+                    c.tool_correction_mm,
+                    c.tool_correction_deg,
+                    c.given_residual_rms_mm,
+                    c.fitted_residual_rms_mm
+                );
+            }
         }
         Err(e) => println!("align: {e}"),
     }

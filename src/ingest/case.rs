@@ -109,6 +109,11 @@ pub struct ToolRoles {
 pub struct ClockHints {
     /// The reference clock: `console` (the host) unless configured otherwise.
     pub reference: String,
+    /// What the console's `t_ns` counts: `unix` (default: the host's Unix time, as the
+    /// RGB-D and MCAP arrival times) or `monotonic` (the host's monotonic clock; host
+    /// arrival times then need the `case_start` event's `unix_ns`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub console_clock: Option<String>,
     /// NDI frame-counter rate (60 Hz for Polaris).
     pub tracker_frame_rate_hz: f64,
     /// Robot controller cycle rate (125 Hz CB3, 500 Hz e-Series).
@@ -159,6 +164,7 @@ impl ClockHints {
     pub fn new(reference: &str, tracker_frame_rate_hz: f64, robot_rate_hz: f64) -> Self {
         ClockHints {
             reference: reference.into(),
+            console_clock: None,
             tracker_frame_rate_hz,
             robot_rate_hz,
             camera_period_ms: None,
@@ -193,6 +199,15 @@ impl ClockHints {
             if !(v.is_finite() && v > 0.0 && v <= max) {
                 return bad(key, v, &format!("positive and at most {max}"));
             }
+        }
+        if let Some(c) = &self.console_clock
+            && c != "unix"
+            && c != "monotonic"
+        {
+            return Err(Error::invalid(
+                path,
+                format!("clock.console_clock = {c:?} must be \"unix\" or \"monotonic\""),
+            ));
         }
         match self.camera_period_ms {
             Some(v) if !(v.is_finite() && v > 0.0 && v <= 60_000.0) => {

@@ -171,6 +171,11 @@ pub enum ConsoleEvent {
         software: String,
         /// Pseudonymous case id (`[A-Za-z0-9_-]{1,64}`).
         case_id: String,
+        /// The host's Unix time at this event's `t_ns`, ns, when the console logs it: relates
+        /// a console on a monotonic clock (`clock.console_clock = "monotonic"`) to host
+        /// arrival times, which are Unix time.
+        #[serde(skip_serializing_if = "Option::is_none")]
+        unix_ns: Option<i64>,
     },
     /// The console closed the case.
     CaseEnd,
@@ -387,7 +392,14 @@ fn parse_line(text: &str) -> Result<(i64, u64, ConsoleEvent), String> {
     };
     let event = match kind {
         "case_start" => {
-            only(&obj, kind, &["software", "case_id"])?;
+            only(&obj, kind, &["software", "case_id", "unix_ns"])?;
+            let unix_ns = match obj.get("unix_ns") {
+                None => None,
+                Some(v) => Some(
+                    v.as_i64()
+                        .ok_or("case_start: `unix_ns` must be an integer (ns)".to_string())?,
+                ),
+            };
             let software = string(&obj, kind, "software")?.to_string();
             let case_id = string(&obj, kind, "case_id")?;
             let id_ok = !case_id.is_empty()
@@ -404,6 +416,7 @@ fn parse_line(text: &str) -> Result<(i64, u64, ConsoleEvent), String> {
             ConsoleEvent::CaseStart {
                 software,
                 case_id: case_id.to_string(),
+                unix_ns,
             }
         }
         "case_end" => {

@@ -246,7 +246,9 @@ pub fn read_preop_with(
                 (None, None) => {
                     return Err(Error::invalid(
                         &toml,
-                        "files: neither ct_dicom nor ct_nifti is set",
+                        "files: neither ct_dicom nor ct_nifti is set: build and tokenize need \
+                         the CT (the PIT's key views and shape context are cut from it); \
+                         inspect works without it",
                     ));
                 }
             };
