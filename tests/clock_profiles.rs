@@ -55,6 +55,16 @@ fn profiles() -> Vec<EvidenceCase> {
             noise: true,
         },
         EvidenceCase {
+            name: "polled, fast",
+            timing: Timing {
+                pace: MotionPace::Fast,
+                max_skew_ppm: Some(100.0),
+                tracker_noise: realistic,
+                ..Timing::default()
+            },
+            noise: true,
+        },
+        EvidenceCase {
             name: "separate, slow",
             timing: Timing {
                 evidence: EvidenceProfile::Separate,
@@ -196,11 +206,17 @@ fn every_evidence_profile_meets_half_a_millisecond_over_ten_seeds() {
             };
             assert_eq!(e.tracker_evidence, want, "{} seed {seed}", p.name);
         }
+        let max = |f: &dyn Fn(&Errors) -> f64| rows.iter().map(|(_, e)| f(e)).fold(0.0, f64::max);
         eprintln!(
-            "{}: worst seed {} ({:.1} µs)\n",
+            "{}: worst seed {} ({:.1} µs); max |error| over seeds: measurement time {:.1} µs, tracker skew {:.3} ppm, latency {:.1} µs, robot {:.1} µs, robot skew {:.3} ppm\n",
             p.name,
             worst.0,
-            worst.1 as f64 * 1e-3
+            worst.1 as f64 * 1e-3,
+            max(&|e| e.measured_ns as f64 * 1e-3),
+            max(&|e| e.tracker_skew_ppm.abs()),
+            max(&|e| e.latency_ns.map_or(0.0, |l| l.abs() as f64 * 1e-3)),
+            max(&|e| e.robot_ns as f64 * 1e-3),
+            max(&|e| e.robot_skew_ppm.abs()),
         );
     }
     assert!(failures.is_empty(), "{failures:#?}");
