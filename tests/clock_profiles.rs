@@ -120,6 +120,8 @@ struct Errors {
     robot_ns: i64,
     robot_skew_ppm: f64,
     tracker_evidence: Evidence,
+    /// 1 σ the pipeline states for the measurement time over the span, ns.
+    measured_sigma_ns: f64,
 }
 
 fn errors(dir: &Path) -> Errors {
@@ -151,6 +153,11 @@ fn errors(dir: &Path) -> Errors {
         robot_ns: worst_over(&r.model, &truth.robot.clock, r.device_span_ns),
         robot_skew_ppm: r.model.skew_ppm - truth.robot.clock.skew_ppm,
         tracker_evidence: t.evidence,
+        measured_sigma_ns: if synced {
+            latency.uncertainty_ns as f64 + t.span_uncertainty_ns()
+        } else {
+            t.span_uncertainty_ns()
+        },
     }
 }
 
@@ -169,15 +176,16 @@ fn every_evidence_profile_meets_half_a_millisecond_over_ten_seeds() {
             })
             .collect();
         eprintln!(
-            "{:<30} {:>4} | {:>9} {:>8} | {:>9} | {:>9} {:>8} | tracker evidence",
-            "profile", "seed", "meas µs", "ppm", "lat µs", "robot µs", "ppm"
+            "{:<30} {:>4} | {:>9} {:>7} {:>8} | {:>9} | {:>9} {:>8} | tracker evidence",
+            "profile", "seed", "meas µs", "±µs", "ppm", "lat µs", "robot µs", "ppm"
         );
         let mut worst = (0u64, 0i64);
         for (seed, e) in &rows {
             eprintln!(
-                "{:<30} {seed:>4} | {:>+9.1} {:>+8.3} | {:>9} | {:>+9.1} {:>+8.3} | {:?}",
+                "{:<30} {seed:>4} | {:>+9.1} {:>7.1} {:>+8.3} | {:>9} | {:>+9.1} {:>+8.3} | {:?}",
                 p.name,
                 e.measured_ns as f64 * 1e-3,
+                e.measured_sigma_ns * 1e-3,
                 e.tracker_skew_ppm,
                 e.latency_ns
                     .map_or("-".into(), |l| format!("{:+.1}", l as f64 * 1e-3)),
@@ -191,6 +199,14 @@ fn every_evidence_profile_meets_half_a_millisecond_over_ten_seeds() {
                 .max(e.latency_ns.unwrap_or(0).abs());
             if worst_here >= worst.1 {
                 worst = (*seed, worst_here);
+            }
+            // The stated uncertainty is honest: the error within 4 of it (and 20 µs).
+            let honest = (e.measured_ns as f64) < 4.0 * e.measured_sigma_ns + 20_000.0;
+            if !honest {
+                failures.push(format!(
+                    "{} seed {seed}: error {} ns beyond 4 × the stated {:.0} ns",
+                    p.name, e.measured_ns, e.measured_sigma_ns
+                ));
             }
             let bad = e.measured_ns >= 500_000
                 || e.robot_ns >= 500_000

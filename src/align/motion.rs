@@ -150,9 +150,12 @@ pub struct MotionCalibration {
     pub seed_correlation: f64,
     /// Per-window shifts against the model.
     pub windows: Vec<WindowShift>,
-    /// Spread of the window shifts about the model (rms, ns): drift or an unmodelled clock
-    /// shows as a large value.
+    /// Spread of the window shifts about the model (rms, ns).
     pub window_rms_ns: f64,
+    /// Reduced χ² of the window shifts against their formal σ: about 1 when the affine clock
+    /// model and white noise hold; drift or an unmodelled clock shows as a large value (the
+    /// uncertainties are inflated by its root when it is over 1).
+    pub window_chi2: f64,
     /// The fitted `robot_base_from_tracker`.
     pub robot_base_from_tracker: RigidJson,
     /// The fitted `blade_from_ee_marker`.
@@ -658,25 +661,27 @@ pub fn calibrate(
         }
         lo = hi;
     }
-    // Honest uncertainty: the windows' scatter about the model, as a σ of the mean.
-    let informative: Vec<&WindowShift> = windows.iter().filter(|w| w.sigma_ns < 5e6).collect();
+    // Honest uncertainty: the windows' shifts against their own formal σ. White residuals
+    // give a reduced χ² near 1; correlated residuals, drift or an unmodelled clock give more,
+    // and the formal uncertainties are inflated by its root.
+    let informative: Vec<&WindowShift> = windows.iter().filter(|w| w.sigma_ns > 0.0).collect();
     let window_rms_ns = if informative.is_empty() {
         0.0
     } else {
         (informative.iter().map(|w| w.shift_ns.powi(2)).sum::<f64>() / informative.len() as f64)
             .sqrt()
     };
-    let (offset_unc, skew_unc) = if informative.len() >= 3 {
-        let k = informative.len() as f64;
-        let spread = window_rms_ns / k.sqrt();
-        let span_s = (d1 - d0) as f64 * 1e-9;
-        (
-            formal_offset_ns.max(spread),
-            formal_skew_ppm.max(spread * 1e-9 / (span_s / 12f64.sqrt()) * 1e6 * 2.0),
-        )
+    let window_chi2 = if informative.len() >= 3 {
+        informative
+            .iter()
+            .map(|w| (w.shift_ns / w.sigma_ns).powi(2))
+            .sum::<f64>()
+            / (informative.len() - 2) as f64
     } else {
-        (formal_offset_ns, formal_skew_ppm)
+        1.0
     };
+    let inflate = window_chi2.sqrt().max(1.0);
+    let (offset_unc, skew_unc) = (formal_offset_ns * inflate, formal_skew_ppm * inflate);
 
     let fitted_rms_mm = (a_final.sum_t2 / n_used as f64).sqrt();
     let residual_rms_deg = (a_final.sum_r2 / n_used as f64).sqrt().to_degrees();
@@ -728,6 +733,7 @@ pub fn calibrate(
         seed_correlation: seed.peak_correlation,
         windows,
         window_rms_ns,
+        window_chi2,
         robot_base_from_tracker: RigidJson::from_pose(&state.base_from_tracker),
         blade_from_ee_marker: RigidJson::from_pose(&state.blade_from_marker),
         check,

@@ -290,14 +290,15 @@ pub fn fit_case_clocks(
         evidence_pairs: Vec::new(),
     };
     fit.notes.push(format!(
-        "measurement time from pose residuals against the {robot_name} TCP: {} samples, marker residual {:.3} mm / {:.4}° rms, skew {:+.3} ± {:.3} ppm, {} windows with {:.1} µs rms shift",
+        "measurement time from pose residuals against the {robot_name} TCP: {} samples, marker residual {:.3} mm / {:.4}° rms, skew {:+.3} ± {:.3} ppm, {} windows with {:.1} µs rms shift (reduced χ² {:.2})",
         motion.samples,
         motion.residual_rms_mm,
         motion.residual_rms_deg,
         m.skew_ppm,
         skew_sigma,
         motion.windows.len(),
-        motion.window_rms_ns * 1e-3
+        motion.window_rms_ns * 1e-3,
+        motion.window_chi2
     ));
     let (latency_ns, latency_sigma) = match &sync_fit {
         Some(sf) => {
