@@ -47,10 +47,36 @@ fn is_key(name: &str) -> bool {
         || name == "counter"
 }
 
+/// `a + (b − a)·t` for `t ∈ [0, 1]` without overflow (`b − a` overflows for values near
+/// ±f64::MAX of opposite signs).
+fn lerp(a: f64, b: f64, t: f64) -> f64 {
+    if t <= 0.0 {
+        a
+    } else if t >= 1.0 {
+        b
+    } else {
+        a * (1.0 - t) + b * t
+    }
+}
+
 fn quantile(sorted: &[f64], q: f64) -> f64 {
     let pos = q * (sorted.len() - 1) as f64;
     let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
-    sorted[lo] + (sorted[hi] - sorted[lo]) * (pos - lo as f64)
+    lerp(sorted[lo], sorted[hi], pos - lo as f64)
+}
+
+/// A power of two at least the largest magnitude of `v` (within 2^-1022 … 2^1023): moments
+/// are computed on values divided by it, so no sum or square overflows and the statistics
+/// of finite values are finite by construction. Dividing by a power of two is exact, so
+/// ordinary values give the same bits as unscaled arithmetic.
+fn scale_of(v: impl Iterator<Item = f64>) -> f64 {
+    let max = v.map(f64::abs).fold(0.0, f64::max);
+    let e = if max > 0.0 {
+        max.log2().ceil().clamp(-1022.0, 1023.0) as i32
+    } else {
+        0
+    };
+    2f64.powi(e)
 }
 
 fn sketch(mut v: Vec<f64>) -> Option<FieldSketch> {
@@ -60,15 +86,16 @@ fn sketch(mut v: Vec<f64>) -> Option<FieldSketch> {
     }
     v.sort_unstable_by(f64::total_cmp);
     let n = v.len() as f64;
-    let mean = v.iter().sum::<f64>() / n;
-    let var = v.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / n;
+    let k = scale_of(v.iter().copied());
+    let mean_k = v.iter().map(|x| x / k).sum::<f64>() / n;
+    let var_k = v.iter().map(|x| (x / k - mean_k).powi(2)).sum::<f64>() / n;
     Some(FieldSketch {
         stats: FieldStats {
             count: v.len() as u64,
             min: v[0],
             max: v[v.len() - 1],
-            mean,
-            std: var.sqrt(),
+            mean: mean_k * k,
+            std: var_k.sqrt() * k,
             q01: quantile(&v, 0.01),
             q99: quantile(&v, 0.99),
         },
@@ -130,7 +157,12 @@ fn mixture_cdf(parts: &[&FieldSketch], x: f64) -> f64 {
             } else {
                 let k = q.partition_point(|&v| v <= x).clamp(1, 100);
                 let (a, b) = (q[k - 1], q[k]);
-                let frac = if b > a { (x - a) / (b - a) } else { 1.0 };
+                // Halved: a difference of values near ±f64::MAX must not overflow.
+                let frac = if b > a {
+                    (x * 0.5 - a * 0.5) / (b * 0.5 - a * 0.5)
+                } else {
+                    1.0
+                };
                 ((k - 1) as f64 + frac) / 100.0
             };
             f * p.stats.count as f64
@@ -148,18 +180,25 @@ pub fn merge(parts: &[&FieldSketch]) -> Option<FieldStats> {
         return Some(parts[0].stats.clone());
     }
     let n: f64 = parts.iter().map(|p| p.stats.count as f64).sum();
-    let mean = parts
+    // Weighted by count shares and on values divided by the largest magnitude: finite.
+    let k = scale_of(
+        parts
+            .iter()
+            .flat_map(|p| [p.stats.min, p.stats.max, p.stats.mean, p.stats.std])
+            .filter(|x| x.is_finite()),
+    );
+    let mean_k = parts
         .iter()
-        .map(|p| p.stats.mean * p.stats.count as f64)
-        .sum::<f64>()
-        / n;
-    let m2: f64 = parts
+        .map(|p| p.stats.mean / k * (p.stats.count as f64 / n))
+        .sum::<f64>();
+    let var_k: f64 = parts
         .iter()
         .map(|p| {
-            let c = p.stats.count as f64;
-            c * (p.stats.std * p.stats.std + (p.stats.mean - mean).powi(2))
+            let w = p.stats.count as f64 / n;
+            w * ((p.stats.std / k).powi(2) + (p.stats.mean / k - mean_k).powi(2))
         })
         .sum();
+    let mean = mean_k * k;
     let min = parts
         .iter()
         .map(|p| p.stats.min)
@@ -171,21 +210,21 @@ pub fn merge(parts: &[&FieldSketch]) -> Option<FieldStats> {
     let inv = |q: f64| {
         let (mut lo, mut hi) = (min, max);
         for _ in 0..100 {
-            let mid = 0.5 * (lo + hi);
+            let mid = 0.5 * lo + 0.5 * hi;
             if mixture_cdf(parts, mid) < q {
                 lo = mid;
             } else {
                 hi = mid;
             }
         }
-        0.5 * (lo + hi)
+        0.5 * lo + 0.5 * hi
     };
     Some(FieldStats {
         count: n as u64,
         min,
         max,
         mean,
-        std: (m2 / n).sqrt(),
+        std: var_k.sqrt() * k,
         q01: inv(0.01),
         q99: inv(0.99),
     })
@@ -239,6 +278,33 @@ mod tests {
         // numpy.std(range(101)) = 29.154759…; numpy.quantile(…, 0.01) = 1.0
         assert!((x.std - 29.154_759_474_226_5).abs() < 1e-9);
         assert_eq!((x.q01, x.q99), (1.0, 99.0));
+    }
+
+    #[test]
+    fn extreme_values_give_finite_statistics() {
+        // Issue 18 finding 1: 1e308 overflowed the sums and squares to inf (JSON null).
+        let v = vec![1e308, -1e308, 0.0, 1.5, f64::MAX];
+        let s = sketch(v.clone()).unwrap();
+        let all = [
+            s.stats.mean,
+            s.stats.std,
+            s.stats.q01,
+            s.stats.q99,
+            s.stats.min,
+            s.stats.max,
+        ];
+        assert!(all.iter().all(|x| x.is_finite()), "{s:?}");
+        assert!(s.percentiles.iter().all(|x| x.is_finite()));
+        let other = sketch(vec![-f64::MAX, 2.0, 3.0]).unwrap();
+        let m = merge(&[&s, &other]).unwrap();
+        for x in [m.mean, m.std, m.q01, m.q99] {
+            assert!(x.is_finite(), "{m:?}");
+        }
+        // Ordinary values are unchanged by the scaling (to rounding).
+        let plain = sketch((0..101).map(f64::from).collect()).unwrap();
+        assert!((plain.stats.std - 29.154_759_474_226_5).abs() < 1e-9);
+        assert!((plain.stats.mean - 50.0).abs() < 1e-12);
+        assert!(serde_json::to_string(&m).unwrap().contains("\"std\":"));
     }
 
     #[test]
