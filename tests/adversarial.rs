@@ -51,3 +51,45 @@ fn finding_01_one_extreme_value_does_not_poison_the_dataset() {
     let r = arthrocut(&["validate", d]);
     assert!(r.ok, "{}{}", r.stdout, r.stderr);
 }
+
+/// Finding 13: a closed stdout (`inspect CASE | head -1`, `build-all … | head -1`) panicked,
+/// and `build-all` then left the dataset's statistics empty. Now it is a normal end: the
+/// work completes, only the output is dropped.
+#[test]
+fn finding_13_a_closed_stdout_is_a_normal_end() {
+    use std::process::{Command, Stdio};
+    let tmp = tempdir();
+    let cases = tmp.path().join("cases");
+    copy_dir(&fixture(), &cases.join("a"));
+    let ds = tmp.path().join("ds");
+    let fixture_dir = fixture();
+    let runs: [Vec<&std::ffi::OsStr>; 2] = [
+        vec!["inspect".as_ref(), fixture_dir.as_os_str()],
+        vec![
+            "build-all".as_ref(),
+            cases.as_os_str(),
+            "--out".as_ref(),
+            ds.as_os_str(),
+        ],
+    ];
+    for args in runs {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_arthrocut"))
+            .args(&args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        // Close the reading end before the command writes anything: every write is EPIPE.
+        drop(child.stdout.take());
+        let out = child.wait_with_output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{args:?}: {:?} {stderr}", out.status);
+        assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
+    }
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ds.join("manifest.json")).unwrap()).unwrap();
+    assert!(
+        manifest["stats"].as_object().is_some_and(|m| !m.is_empty()),
+        "{manifest}"
+    );
+}

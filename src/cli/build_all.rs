@@ -58,7 +58,7 @@ pub(super) fn build_all_command(
     let cases = build_all::select_shard(listed, shard);
     let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     if !json {
-        println!(
+        outln!(
             "build-all: {} cases{} → {}, {jobs} at a time",
             cases.len(),
             shard.map_or(String::new(), |s| format!(
@@ -73,7 +73,7 @@ pub(super) fn build_all_command(
         Event::Finished(o) => {
             bar.inc(1);
             if !json {
-                bar.suspend(|| println!("{}", case_line(o)));
+                bar.suspend(|| outln!("{}", case_line(o)));
             }
         }
     };
@@ -85,7 +85,7 @@ pub(super) fn build_all_command(
     )?;
     bar.finish_and_clear();
     if json {
-        println!("{}", serde_json::to_string_pretty(&r)?);
+        outln!("{}", serde_json::to_string_pretty(&r)?);
     } else {
         print_summary(&r);
     }
@@ -149,16 +149,16 @@ fn print_summary(r: &BuildAllReport) {
         .filter(|o| o.status == Status::Failed)
         .collect();
     if !failed.is_empty() {
-        println!("failed:");
+        outln!("failed:");
         for o in &failed {
-            println!(
+            outln!(
                 "  {}: {}",
                 o.case_dir.display(),
                 o.error.as_deref().unwrap_or("?")
             );
         }
     }
-    println!(
+    outln!(
         "built {}, skipped {}, failed {} of {} cases into {}",
         r.built,
         r.skipped,
@@ -178,17 +178,17 @@ fn print_summary(r: &BuildAllReport) {
             }
         }
     }
-    println!("  {:<10} {:>9} {:>9}", "stage", "sum s", "max s");
+    outln!("  {:<10} {:>9} {:>9}", "stage", "sum s", "max s");
     for (name, sum, max) in &rows {
-        println!("  {name:<10} {sum:>9.3} {max:>9.3}");
+        outln!("  {name:<10} {sum:>9.3} {max:>9.3}");
     }
     match r.cpu_s {
-        Some(cpu) => println!(
+        Some(cpu) => outln!(
             "  wall {:.2} s, CPU {cpu:.2} s (user + sys) = {:.2} cores busy, {} jobs",
             r.wall_s,
             cpu / r.wall_s.max(1e-9),
             r.jobs
         ),
-        None => println!("  wall {:.2} s, {} jobs", r.wall_s, r.jobs),
+        None => outln!("  wall {:.2} s, {} jobs", r.wall_s, r.jobs),
     }
 }

@@ -13,6 +13,32 @@ use crate::ingest::case::CaseManifest;
 use crate::ingest::case_streams::{Case, read_streams};
 use crate::synth::{self, Profile, SynthOptions, SynthReport};
 
+/// `println!` that treats a closed stdout (`arthrocut … | head -1`) as the reader's choice,
+/// not an error: the command's work goes on to its end (a dataset is completed, its
+/// statistics merged) and only the output is dropped. `println!` would panic there.
+macro_rules! outln {
+    ($($t:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stdout().lock(), $($t)*);
+    }};
+}
+
+/// `eprintln!` that does not panic on a closed stderr (`… 2>&1 | head -1`).
+macro_rules! errln {
+    ($($t:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stderr().lock(), $($t)*);
+    }};
+}
+
+/// `print!` with [`outln!`]'s handling of a closed stdout.
+macro_rules! out {
+    ($($t:tt)*) => {{
+        use std::io::Write as _;
+        let _ = write!(std::io::stdout().lock(), $($t)*);
+    }};
+}
+
 mod build_all;
 
 /// Seed of the embedded default case that `demo` generates.
@@ -262,7 +288,7 @@ pub fn main() -> ExitCode {
                     msg.push_str(&c);
                 }
             }
-            eprintln!("arthrocut: error: {msg}");
+            errln!("arthrocut: error: {msg}");
             ExitCode::FAILURE
         }
     }
@@ -331,10 +357,10 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             v.write_nifti(&out)?;
             let summary = v.summary();
             if json {
-                println!("{}", serde_json::to_string_pretty(&summary)?);
+                outln!("{}", serde_json::to_string_pretty(&summary)?);
             } else {
-                print!("{summary}");
-                println!("wrote {}", out.display());
+                out!("{summary}");
+                outln!("wrote {}", out.display());
             }
             Ok(())
         }
@@ -344,7 +370,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
                 &out,
                 (serde_json::to_string_pretty(&doc)? + "\n").as_bytes(),
             )?;
-            println!(
+            outln!(
                 "registry v{} ({} tokens, hash {}) → {}",
                 doc.version,
                 doc.token_count,
@@ -354,21 +380,21 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             if let Some(p) = added_tokens {
                 let j = crate::tokenize::registry::added_tokens_json();
                 write_atomic(&p, (serde_json::to_string_pretty(&j)? + "\n").as_bytes())?;
-                println!("added tokens → {}", p.display());
+                outln!("added tokens → {}", p.display());
             }
             Ok(())
         }
         Command::Grammar { out } => {
             let files = crate::tokenize::grammar::write_grammars(&out)?;
             let doc = crate::tokenize::registry::registry_doc();
-            println!(
+            outln!(
                 "AGT grammar for registry v{} (hash {}): {} files",
                 doc.version,
                 doc.hash,
                 files.len()
             );
             for f in &files {
-                println!("  {}", f.display());
+                outln!("  {}", f.display());
             }
             Ok(())
         }
@@ -402,7 +428,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Report { dataset, case, out } => report(&dataset, case.as_deref(), out.as_deref()),
         Command::Schemas { out } => {
             for p in crate::export::schema::write_shard_schemas(&out)? {
-                println!("{}", p.display());
+                outln!("{}", p.display());
             }
             Ok(())
         }
@@ -437,10 +463,10 @@ fn deid(
     let start = Instant::now();
     let s = deid_folder(in_dir, out_dir, &opts)?;
     for e in &s.refused {
-        eprintln!("arthrocut: refused: {e}");
+        errln!("arthrocut: refused: {e}");
     }
     let c = &s.counts;
-    println!(
+    outln!(
         "de-identified {} DICOM files into {} in {:.1} s; skipped {} non-DICOM and {} DICOMDIR; \
          refused {}",
         s.written.len(),
@@ -450,7 +476,7 @@ fn deid(
         s.skipped_dicomdir,
         s.refused.len()
     );
-    println!(
+    outln!(
         "  attributes: {} removed, {} emptied, {} dummy, {} private removed, {} free-text \
          emptied, {} unknown-VR removed; {} UIDs replaced",
         c.removed,
@@ -473,44 +499,44 @@ fn demo(dir: PathBuf) -> anyhow::Result<()> {
         std::fs::remove_dir_all(&case)
             .with_context(|| format!("removing the previous demo case {}", case.display()))?;
     }
-    println!("arthrocut demo: synthesizing the default case (profile small, seed {DEMO_SEED})");
+    outln!("arthrocut demo: synthesizing the default case (profile small, seed {DEMO_SEED})");
     let start = Instant::now();
     let synth_report = synth::generate(&case, &SynthOptions::new(Profile::Small, DEMO_SEED))?;
     print_summary(&synth_report, start.elapsed().as_secs_f64());
     let manifest = CaseManifest::read(&case)?;
-    println!(
+    outln!(
         "case contract: {} validated (case {}, {:?} knee)",
         case.join("case.toml").display(),
         manifest.case_id,
         manifest.knee_side
     );
-    println!("\nfiles:");
+    outln!("\nfiles:");
     for (key, rel) in manifest.files.entries() {
         let path = case.join(rel);
-        println!("  {key:<13} {rel:<26} {:>10}", human_bytes(du(&path)));
+        outln!("  {key:<13} {rel:<26} {:>10}", human_bytes(du(&path)));
     }
-    println!(
+    outln!(
         "  {:<13} {:<26} {:>10}",
         "ground truth",
         "ground_truth/",
         human_bytes(du(&case.join("ground_truth")))
     );
-    println!("\ningest + align (what `arthrocut inspect` reports):");
+    outln!("\ningest + align (what `arthrocut inspect` reports):");
     let t = Instant::now();
     inspect(&case, false)?;
-    println!("ingest + align took {:.2} s", t.elapsed().as_secs_f64());
+    outln!("ingest + align took {:.2} s", t.elapsed().as_secs_f64());
     let dataset = dir.join("dataset");
     if dataset.exists() {
         std::fs::remove_dir_all(&dataset)
             .with_context(|| format!("removing the previous demo dataset {}", dataset.display()))?;
     }
-    println!("\nbuild (ingest → align → tokenize → export):");
+    outln!("\nbuild (ingest → align → tokenize → export):");
     build(&case, &dataset, false, true, &Default::default())?;
-    println!("\nvalidate:");
+    outln!("\nvalidate:");
     validate(&dataset, false)?;
-    println!("\nQA report:");
+    outln!("\nQA report:");
     report(&dataset, None, None)?;
-    println!(
+    outln!(
         "\nthe case is at {}, its dataset at {}:\n  \
          manifest.json (every shard and file with BLAKE3), template.toml, dataset_info.json\n  \
          shards/{{timeline,tast,agt,pit,samples,packs,frames}}/ (Parquet: pyarrow, polars, DuckDB, datasets)\n  \
@@ -525,12 +551,12 @@ fn demo(dir: PathBuf) -> anyhow::Result<()> {
 fn validate(dataset: &std::path::Path, json: bool) -> anyhow::Result<()> {
     let r = crate::export::validate::validate_dataset(dataset)?;
     if json {
-        println!("{}", serde_json::to_string_pretty(&r)?);
+        outln!("{}", serde_json::to_string_pretty(&r)?);
     } else {
         for p in &r.problems {
-            println!("  {}: {}", p.path, p.message);
+            outln!("  {}: {}", p.path, p.message);
         }
-        println!(
+        outln!(
             "  {}: {} shards, {} rows, {} actions and {} sample targets through the grammar, {} images decoded, {} problems",
             dataset.display(),
             r.shards,
@@ -559,7 +585,7 @@ fn report(
     out: Option<&std::path::Path>,
 ) -> anyhow::Result<()> {
     let r = crate::report::write_report(dataset, case, out)?;
-    println!(
+    outln!(
         "report of {} case(s), {} curation flag(s) → {} ({})",
         r.cases.len(),
         r.flags,
@@ -669,9 +695,9 @@ fn build(
         (CaseBuild::UpToDate { case_id }, _) => {
             if json {
                 let v = serde_json::json!({ "case_id": case_id, "status": "skipped" });
-                println!("{}", serde_json::to_string_pretty(&v)?);
+                outln!("{}", serde_json::to_string_pretty(&v)?);
             } else {
-                println!(
+                outln!(
                     "case {case_id} → {}: up to date (use --force to rebuild)",
                     dataset.display()
                 );
@@ -680,12 +706,12 @@ fn build(
         }
     };
     if json {
-        println!("{}", serde_json::to_string_pretty(&r)?);
+        outln!("{}", serde_json::to_string_pretty(&r)?);
         return Ok(());
     }
-    println!("case {} → {}", r.case_id, dataset.display());
+    outln!("case {} → {}", r.case_id, dataset.display());
     for s in &r.shards {
-        println!(
+        outln!(
             "  {:<9} {:>7} rows {:>10}  {}  blake3 {}",
             s.family,
             s.rows,
@@ -694,12 +720,15 @@ fn build(
             &s.blake3[..16]
         );
     }
-    println!(
+    outln!(
         "  samples: {} ({} split), {} packs, {} excluded by curation",
-        r.samples, r.split, r.packs, r.samples_excluded
+        r.samples,
+        r.split,
+        r.packs,
+        r.samples_excluded
     );
     let q = &r.qa;
-    println!(
+    outln!(
         "  tokens: PIT {}, TAST mean {:.1} per step; {} values out of range, {} safety violations, {} commands outside the grid, {} robot-base targets not converted",
         q.pit_tokens,
         q.tast_tokens_mean,
@@ -715,13 +744,18 @@ fn build(
                 format!("steps {first}–{last}")
             }
         };
-        println!(
+        outln!(
             "  QA flag {} ({}): {scope}: {:.3} {} (threshold {} {})",
-            f.rule, f.subject, f.measured, f.unit, f.threshold, f.unit
+            f.rule,
+            f.subject,
+            f.measured,
+            f.unit,
+            f.threshold,
+            f.unit
         );
     }
     let s = &r.times;
-    println!(
+    outln!(
         "  stages: ingest {:.3} s, align {:.3} s, tokenize {:.3} s, export {:.3} s; total {:.3} s",
         s.ingest_s,
         s.align_s,
@@ -781,22 +815,22 @@ fn inspect(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
             "streams": stats,
             "align": align_json,
         });
-        println!("{}", serde_json::to_string_pretty(&v)?);
+        outln!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
     }
-    println!(
+    outln!(
         "case {} ({:?} knee) at {}",
         case.manifest.case_id,
         case.manifest.knee_side,
         dir.display()
     );
     for v in &volumes {
-        print!("{v}");
+        out!("{v}");
     }
     if preop.is_none() {
-        println!("no CT (files.ct_dicom / ct_nifti): streams and clocks only; build needs the CT");
+        outln!("no CT (files.ct_dicom / ct_nifti): streams and clocks only; build needs the CT");
     }
-    println!(
+    outln!(
         "MR: {}; plan: {} planes, {} landmarks{}",
         match mr_status {
             crate::ingest::preop::MrStatus::Absent => "none",
@@ -813,9 +847,15 @@ fn inspect(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
             ""
         }
     );
-    println!(
+    outln!(
         "{:<32} {:>8} {:>9} {:>9} {:>11} {:>5} {:>5}  statuses / notes",
-        "stream", "samples", "span s", "rate Hz", "jitter p95", "gaps", "dup/back"
+        "stream",
+        "samples",
+        "span s",
+        "rate Hz",
+        "jitter p95",
+        "gaps",
+        "dup/back"
     );
     for s in &stats {
         let jitter = s
@@ -829,7 +869,7 @@ fn inspect(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
             .iter()
             .map(|(k, v)| format!("{k}={v}"))
             .collect();
-        println!(
+        outln!(
             "{:<32} {:>8} {:>9.3} {:>9} {:>11} {:>5} {:>2}/{:<2}  {}",
             s.name,
             s.samples,
@@ -849,7 +889,7 @@ fn inspect(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
     match &aligned {
         Ok(a) => {
             for f in &a.provenance.clocks.fits {
-                println!(
+                outln!(
                     "clock {:<10} {:?} from {} of {} pairs: skew {:+.2} ppm, residual rms {:.3} ms, offset ± {:.3} ms",
                     f.stream,
                     f.method,
@@ -862,7 +902,7 @@ fn inspect(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
             }
             let l = &a.provenance.latency;
             let m = &a.provenance.motion;
-            println!(
+            outln!(
                 "tracker latency: {:.3} ± {:.3} ms (motion calibration: {} samples, marker residual {:.3} mm / {:.3}°, {} windows, {:.1} µs rms shift; seed correlation {:.3}); grid: {} steps of {} ms",
                 l.latency_ns as f64 * 1e-6,
                 l.uncertainty_ns as f64 * 1e-6,
@@ -876,7 +916,7 @@ fn inspect(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
                 a.timeline.grid.step_ns / 1_000_000
             );
             if let Some(c) = &m.check {
-                println!(
+                outln!(
                     "registration against the motion: robot_base_from_tracker off by {:.2} mm / {:.3}°, blade_from_ee_marker by {:.2} mm / {:.3}° (marker residual {:.3} mm as given, {:.3} mm fitted)",
                     c.base_correction_mm,
                     c.base_correction_deg,
@@ -887,7 +927,7 @@ fn inspect(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
                 );
             }
         }
-        Err(e) => println!("align: {e}"),
+        Err(e) => outln!("align: {e}"),
     }
     Ok(())
 }
@@ -910,7 +950,7 @@ fn bench(dir: &std::path::Path, repeat: usize) -> anyhow::Result<()> {
             rows = f()?;
             best = best.min(t.elapsed().as_secs_f64());
         }
-        println!(
+        outln!(
             "{label:<28} {:>8.1} MB in {:>7.3} s = {:>7.0} MB/s ({rows} rows)",
             bytes / 1e6,
             best,
@@ -957,9 +997,10 @@ fn bench(dir: &std::path::Path, repeat: usize) -> anyhow::Result<()> {
         best_clocks = best_clocks.min(t.elapsed().as_secs_f64());
         motion_samples = motion.samples;
     }
-    println!(
+    outln!(
         "{:<28} {motion_samples:>8} pose residuals, {:>7.3} s (clock fits + motion calibration + latency)",
-        "align: clocks", best_clocks
+        "align: clocks",
+        best_clocks
     );
     let (mut best_fit, mut best_all) = (f64::INFINITY, f64::INFINITY);
     let mut rows = 0;
@@ -979,19 +1020,19 @@ fn bench(dir: &std::path::Path, repeat: usize) -> anyhow::Result<()> {
         best_fit = best_fit.min(t.elapsed().as_secs_f64());
         rows = aligned.timeline.grid.len;
     }
-    println!(
+    outln!(
         "{:<28} {rows:>8} rows in {:>7.3} s = {:>7.0} rows/s (interpolation only)",
         "align: timeline",
         best_fit,
         rows as f64 / best_fit
     );
-    println!(
+    outln!(
         "{:<28} {rows:>8} rows in {:>7.3} s = {:>7.0} rows/s (clock fits + latency + timeline)",
         "align: whole stage",
         best_all,
         rows as f64 / best_all
     );
-    println!("{}", crate::tokenize::mpr::bench_reslice());
+    outln!("{}", crate::tokenize::mpr::bench_reslice());
 
     // Tokenize: PIT (segmentation, ROI, views), RGB-D depth summaries, TAST and AGT.
     let preop = crate::ingest::preop::read_preop(&case, &Default::default())?;
@@ -1014,7 +1055,7 @@ fn bench(dir: &std::path::Path, repeat: usize) -> anyhow::Result<()> {
         let n: u64 = tk.tast.tokens.iter().map(|&n| u64::from(n)).sum::<u64>()
             + tk.pit.tokens as u64
             + tk.actions.len() as u64 * 5;
-        println!(
+        outln!(
             "{:<28} {n:>8} tokens in {:>7.3} s = {:>7.0} tokens/s ({} TAST blocks, {} depth frames decoded, PIT with {} key views)",
             "tokenize: whole stage",
             best,
@@ -1047,7 +1088,7 @@ fn bench(dir: &std::path::Path, repeat: usize) -> anyhow::Result<()> {
     if let Some((wall, s)) = best {
         // The first build of the process also pays the first touch of the heap (page
         // faults), as a fresh `arthrocut build` does.
-        println!(
+        outln!(
             "{:<28} {wall:>8.3} s end to end, best of {} (first {:.3} s; ingest {:.3}, align {:.3}, tokenize {:.3}, export {:.3} s)",
             "build: one case",
             repeat.max(1),
@@ -1062,29 +1103,32 @@ fn bench(dir: &std::path::Path, repeat: usize) -> anyhow::Result<()> {
 }
 
 fn print_summary(r: &SynthReport, seconds: f64) {
-    println!(
+    outln!(
         "wrote case {} ({:?} knee, {:.1} s of surgery) to {} in {seconds:.1} s",
         r.case_id,
         r.knee_side,
         r.duration_s,
         r.case_dir.display()
     );
-    println!("  CT: {} DICOM slices + NIfTI; MR: NIfTI", r.ct_slices);
-    println!(
+    outln!("  CT: {} DICOM slices + NIfTI; MR: NIfTI", r.ct_slices);
+    outln!(
         "  tracker: {} frames × 3 tools, {} dropouts",
-        r.tracker_frames, r.tracker_dropouts
+        r.tracker_frames,
+        r.tracker_dropouts
     );
-    println!(
+    outln!(
         "  robot: {} controller samples (RTDE CSV + ROS 2 MCAP)",
         r.robot_samples
     );
-    println!(
+    outln!(
         "  RGB-D: {} frame pairs written, {} dropped",
-        r.rgbd_frames, r.rgbd_dropped
+        r.rgbd_frames,
+        r.rgbd_dropped
     );
-    println!(
+    outln!(
         "  console: {} events, {} motion commands",
-        r.console_events, r.commands
+        r.console_events,
+        r.commands
     );
 }
 
@@ -1116,7 +1160,7 @@ fn tokenize(dir: &std::path::Path, out: &std::path::Path) -> anyhow::Result<()> 
     } = crate::export::build::prepare_case(dir, &mut Default::default())?;
     let files = crate::tokenize::run::write_token_dir(&tokens, &aligned.timeline, out)?;
     let q = &tokens.qa;
-    println!(
+    outln!(
         "{}: {} TAST blocks (mean {:.1} tokens), PIT {} tokens, {} actions ({} safety violations), {} values out of range → {} ({} files) in {:.2} s",
         case.manifest.case_id,
         tokens.tast.text.len(),
@@ -1168,7 +1212,7 @@ fn decode(
     }
     let decoded: Vec<_> = actions.iter().map(|a| a.decode(anchor.as_ref())).collect();
     if json {
-        println!("{}", serde_json::to_string_pretty(&decoded)?);
+        outln!("{}", serde_json::to_string_pretty(&decoded)?);
         return Ok(());
     }
     let xyz = |v: [f64; 3]| format!("({:.3}, {:.3}, {:.3})", v[0], v[1], v[2]);
@@ -1189,7 +1233,7 @@ fn decode(
         if let Some(depth) = d.depth_mm {
             line += &format!(" depth {depth:.2} mm");
         }
-        println!("{line}");
+        outln!("{line}");
     }
     Ok(())
 }
