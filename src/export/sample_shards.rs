@@ -16,7 +16,7 @@ use super::parquet::ShardMeta;
 use super::samples::{CaseSamples, Pack, SampleImage, SampleOptions, image_rel_path};
 use super::schema::{FieldType, ListLen, ShardSchema};
 use super::token_shards::{batch, f, family, list3};
-use crate::error::{Error, IoContext, Result};
+use crate::error::{Error, Result};
 
 /// Schema version of the `samples` family.
 pub const SAMPLES_SCHEMA_VERSION: u32 = 1;
@@ -571,9 +571,11 @@ pub fn frames_batch(p: &PreparedCase, frames: &[u32]) -> Result<(SchemaRef, Reco
         .par_iter()
         .map(|&k| {
             let fr = &index.frames[k as usize];
+            // Checked in full and without identifying chunks (ingest::png_clean).
+            let lim = crate::ingest::png_clean::PngLimits::default();
             Ok((
-                std::fs::read(&fr.color).at(&fr.color)?,
-                std::fs::read(&fr.depth).at(&fr.depth)?,
+                crate::ingest::png_clean::read_clean_png(&fr.color, &lim)?.bytes,
+                crate::ingest::png_clean::read_clean_png(&fr.depth, &lim)?.bytes,
             ))
         })
         .collect::<Result<_>>()?;

@@ -658,7 +658,12 @@ pub fn write_sample_images(
                 SampleImage::Frame(f) => {
                     let (index, _) = p.streams.rgbd.as_ref().expect("frames come from the index");
                     let src = &index.frames[*f as usize].color;
-                    frame_bytes = std::fs::read(src).at(src)?;
+                    // Checked in full and without identifying chunks.
+                    frame_bytes = crate::ingest::png_clean::read_clean_png(
+                        src,
+                        &crate::ingest::png_clean::PngLimits::default(),
+                    )?
+                    .bytes;
                     &frame_bytes
                 }
             };

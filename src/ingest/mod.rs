@@ -15,6 +15,7 @@ pub mod mcap_robot;
 pub mod ndi;
 pub mod nifti;
 pub mod plus;
+pub mod png_clean;
 pub mod preop;
 pub mod rgbd;
 pub mod rtde;

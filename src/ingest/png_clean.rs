@@ -1,0 +1,250 @@
+//! PNG files on their way into a dataset: every chunk checked (length, CRC, order), the
+//! image stream fully decoded (zlib, filters, size), and the file rewritten with only the
+//! chunks that decide its pixels. Camera software writes serial numbers, user names and
+//! times into text chunks (`tEXt`, `zTXt`, `iTXt`), `tIME` and `eXIf`; an ICC profile
+//! (`iCCP`) carries a free-text name. None of them reaches an output.
+
+use std::path::Path;
+
+use crate::error::{Error, IoContext, Result};
+
+/// The 8-byte PNG signature.
+const SIGNATURE: [u8; 8] = [0x89, b'P', b'N', b'G', 0x0D, 0x0A, 0x1A, 0x0A];
+
+/// Ancillary chunks kept because they change how the pixels are read: transparency, gamma,
+/// chromaticities, the sRGB intent, significant bits. Every other ancillary chunk (text,
+/// time, Exif, ICC profiles with their names, private chunks) is dropped.
+const KEPT_ANCILLARY: [&[u8; 4]; 5] = [b"tRNS", b"gAMA", b"cHRM", b"sRGB", b"sBIT"];
+
+/// Limits of a PNG read into a dataset.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PngLimits {
+    /// Largest file, bytes (default 64 MiB).
+    pub max_file_bytes: u64,
+    /// Largest decoded image, bytes (default 256 MiB).
+    pub max_decoded_bytes: usize,
+}
+
+impl Default for PngLimits {
+    fn default() -> Self {
+        PngLimits {
+            max_file_bytes: 64 << 20,
+            max_decoded_bytes: 256 << 20,
+        }
+    }
+}
+
+/// What a cleaned PNG dropped.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Cleaned {
+    /// The PNG as it goes into the dataset.
+    pub bytes: Vec<u8>,
+    /// Chunk types dropped, in file order.
+    pub dropped: Vec<String>,
+}
+
+fn chunk_name(t: &[u8]) -> String {
+    t.iter()
+        .map(|&b| {
+            if b.is_ascii_alphabetic() {
+                b as char
+            } else {
+                '?'
+            }
+        })
+        .collect()
+}
+
+/// Reads `path` (within `limits`), checks it and returns it without identifying chunks.
+pub fn read_clean_png(path: &Path, limits: &PngLimits) -> Result<Cleaned> {
+    let len = std::fs::metadata(path).at(path)?.len();
+    if len > limits.max_file_bytes {
+        return Err(Error::invalid(
+            path,
+            format!(
+                "PNG of {len} bytes is over the {} byte limit",
+                limits.max_file_bytes
+            ),
+        ));
+    }
+    let bytes = std::fs::read(path).at(path)?;
+    clean_png(&bytes, limits).map_err(|why| Error::invalid(path, why))
+}
+
+/// Checks `bytes` as a PNG and rewrites it with only the critical chunks and
+/// [`KEPT_ANCILLARY`]; anything after `IEND` is dropped. `Err` names the chunk and what is
+/// wrong with it.
+pub fn clean_png(bytes: &[u8], limits: &PngLimits) -> std::result::Result<Cleaned, String> {
+    if bytes.len() < 8 || bytes[..8] != SIGNATURE {
+        return Err("not a PNG (no PNG signature)".into());
+    }
+    let mut out = Vec::with_capacity(bytes.len());
+    out.extend_from_slice(&SIGNATURE);
+    let mut dropped = Vec::new();
+    let mut pos = 8usize;
+    let mut index = 0usize;
+    let mut ended = false;
+    while pos < bytes.len() {
+        let at = |what: &str| format!("chunk {index} at byte {pos}: {what}");
+        if bytes.len() - pos < 12 {
+            return Err(at("truncated chunk header"));
+        }
+        let n = u32::from_be_bytes(bytes[pos..pos + 4].try_into().expect("4 bytes")) as usize;
+        let kind = &bytes[pos + 4..pos + 8];
+        if n > 0x7fff_ffff || bytes.len() - pos - 12 < n {
+            return Err(at(&format!(
+                "{} declares {n} data bytes, {} are left (truncated file)",
+                chunk_name(kind),
+                bytes.len() - pos - 12
+            )));
+        }
+        let body = &bytes[pos + 4..pos + 8 + n];
+        let crc = u32::from_be_bytes(bytes[pos + 8 + n..pos + 12 + n].try_into().expect("4"));
+        if crc32fast::hash(body) != crc {
+            return Err(at(&format!("{} has a wrong CRC", chunk_name(kind))));
+        }
+        if !kind.iter().all(u8::is_ascii_alphabetic) {
+            return Err(at("chunk type is not four letters"));
+        }
+        if index == 0 && kind != b"IHDR" {
+            return Err(at(&format!(
+                "the first chunk is {}, not IHDR",
+                chunk_name(kind)
+            )));
+        }
+        let critical = kind[0].is_ascii_uppercase();
+        if critical || KEPT_ANCILLARY.iter().any(|k| *k == kind) {
+            if critical && !matches!(kind, b"IHDR" | b"PLTE" | b"IDAT" | b"IEND") {
+                return Err(at(&format!("unknown critical chunk {}", chunk_name(kind))));
+            }
+            out.extend_from_slice(&bytes[pos..pos + 12 + n]);
+        } else {
+            dropped.push(chunk_name(kind));
+        }
+        pos += 12 + n;
+        index += 1;
+        if kind == b"IEND" {
+            ended = true;
+            break;
+        }
+    }
+    if !ended {
+        return Err(format!(
+            "no IEND chunk after {index} chunks (truncated file)"
+        ));
+    }
+    // The image stream: zlib, filters and size, decoded in full.
+    let mut decoder = png::Decoder::new_with_limits(
+        std::io::Cursor::new(&out),
+        png::Limits {
+            bytes: limits.max_decoded_bytes,
+        },
+    );
+    decoder.ignore_checksums(false);
+    let mut reader = decoder
+        .read_info()
+        .map_err(|e| format!("PNG header: {e}"))?;
+    let size = reader
+        .output_buffer_size()
+        .ok_or("the decoded image does not fit in memory")?;
+    if size > limits.max_decoded_bytes {
+        return Err(format!(
+            "the decoded image is {size} bytes, over the {} byte limit",
+            limits.max_decoded_bytes
+        ));
+    }
+    let mut buf = vec![0u8; size];
+    reader
+        .next_frame(&mut buf)
+        .map_err(|e| format!("image data: {e}"))?;
+    Ok(Cleaned {
+        bytes: out,
+        dropped,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn png_with_text() -> Vec<u8> {
+        let mut v = Vec::new();
+        {
+            let mut enc = png::Encoder::new(&mut v, 3, 2);
+            enc.set_color(png::ColorType::Rgb);
+            enc.set_depth(png::BitDepth::Eight);
+            enc.add_text_chunk("Author".into(), "Dr. Jane Doe, serial 4711".into())
+                .unwrap();
+            enc.add_ztxt_chunk("Comment".into(), "patient John Smith".into())
+                .unwrap();
+            enc.add_itxt_chunk("Software".into(), "RealSense Viewer on host OR-3".into())
+                .unwrap();
+            let mut w = enc.write_header().unwrap();
+            w.write_image_data(&[7u8; 18]).unwrap();
+        }
+        v
+    }
+
+    #[test]
+    fn text_chunks_are_dropped_and_pixels_kept() {
+        let raw = png_with_text();
+        let c = clean_png(&raw, &PngLimits::default()).unwrap();
+        assert_eq!(c.dropped, ["tEXt", "zTXt", "iTXt"]);
+        for word in ["Jane", "Smith", "OR-3", "tEXt", "zTXt", "iTXt"] {
+            assert!(
+                !c.bytes.windows(word.len()).any(|w| w == word.as_bytes()),
+                "{word}"
+            );
+        }
+        let a = image::load_from_memory(&raw).unwrap().to_rgb8();
+        let b = image::load_from_memory(&c.bytes).unwrap().to_rgb8();
+        assert_eq!(a, b);
+        // Cleaning is idempotent.
+        let again = clean_png(&c.bytes, &PngLimits::default()).unwrap();
+        assert_eq!(again.bytes, c.bytes);
+        assert!(again.dropped.is_empty());
+    }
+
+    #[test]
+    fn broken_pngs_are_refused_with_the_chunk() {
+        let raw = png_with_text();
+        let lim = PngLimits::default();
+        // Truncated in the middle.
+        let e = clean_png(&raw[..raw.len() - 20], &lim).unwrap_err();
+        assert!(e.contains("truncated"), "{e}");
+        // A flipped bit in the image data: the CRC does not match.
+        let mut bad = raw.clone();
+        let idat = bad.windows(4).position(|w| w == b"IDAT").unwrap();
+        bad[idat + 6] ^= 0x40;
+        let e = clean_png(&bad, &lim).unwrap_err();
+        assert!(e.contains("IDAT has a wrong CRC"), "{e}");
+        // A valid CRC over broken zlib data.
+        let mut z = raw.clone();
+        let n = u32::from_be_bytes(z[idat - 4..idat].try_into().unwrap()) as usize;
+        for b in &mut z[idat + 4..idat + 4 + n] {
+            *b = 0xAA;
+        }
+        let crc = crc32fast::hash(&z[idat..idat + 4 + n]);
+        z[idat + 4 + n..idat + 8 + n].copy_from_slice(&crc.to_be_bytes());
+        let e = clean_png(&z, &lim).unwrap_err();
+        assert!(e.contains("image data") || e.contains("PNG header"), "{e}");
+        // Not a PNG; a tail after IEND is dropped.
+        assert!(
+            clean_png(b"GIF89a....", &lim)
+                .unwrap_err()
+                .contains("signature")
+        );
+        let mut tail = raw.clone();
+        tail.extend_from_slice(&[0u8; 1000]);
+        assert_eq!(
+            clean_png(&tail, &lim).unwrap().bytes,
+            clean_png(&raw, &lim).unwrap().bytes
+        );
+        // Limits.
+        let tiny = PngLimits {
+            max_file_bytes: 64,
+            max_decoded_bytes: 8,
+        };
+        assert!(clean_png(&raw, &tiny).unwrap_err().contains("limit"));
+    }
+}
