@@ -540,3 +540,32 @@ fn a_separately_logged_case_builds_and_the_uncertainty_gate_needs_an_opt_in() {
     let record = std::fs::read_to_string(ds2.join(format!("cases/{id}.json"))).unwrap();
     assert!(record.contains("clock_uncertainty_accepted"), "{record}");
 }
+
+/// Robot rows without a TCP pose (NaN, as an MCAP joint state with no pose message gives)
+/// are skipped by the motion calibration, never propagated into a clock or its uncertainty.
+#[test]
+fn robot_rows_without_a_pose_do_not_poison_the_motion_calibration() {
+    let case = Case::open(&common::fixture()).unwrap();
+    let mut streams = read_streams(&case).unwrap();
+    let reg = read_registration(
+        &case.path(&case.manifest.files.registration),
+        &Default::default(),
+    )
+    .unwrap();
+    let opts = ClockFitOptions::from_hints(&case.manifest.clock);
+    let (clean, _, _) = fit_case_clocks(&case, &streams, &reg, &opts).unwrap();
+    let r = streams.robot.as_mut().unwrap();
+    let n = r.tcp_translation_mm.len();
+    for k in (n / 3..n / 3 + 40).chain([n / 2, 2 * n / 3]) {
+        r.tcp_translation_mm[k] = [f64::NAN; 3];
+        r.tcp_rotation_wxyz[k] = [f64::NAN; 4];
+    }
+    let (holed, latency, motion) = fit_case_clocks(&case, &streams, &reg, &opts).unwrap();
+    let (a, b) = (clean.get("tracker").unwrap(), holed.get("tracker").unwrap());
+    let t = a.device_span_ns[0] / 2 + a.device_span_ns[1] / 2;
+    let d = (a.model.to_reference(t) - b.model.to_reference(t)).abs();
+    assert!(d < 50_000, "{d} ns");
+    assert!(b.model.skew_ppm.is_finite() && b.offset_uncertainty_ns.is_finite());
+    assert!(b.offset_uncertainty_ns > 0.0 && motion.offset_uncertainty_ns > 0.0);
+    assert!(latency.uncertainty_ns > 0);
+}

@@ -1838,6 +1838,10 @@ fn fit_robot_arrivals(
         FitMethod::LowerEnvelope,
         &f,
     );
+    // The least delay is an assumption known to `robot_arrival_delay_sd_ns`.
+    out.offset_uncertainty_ns = f
+        .offset_uncertainty_ns
+        .hypot(opts.robot_arrival_delay_sd_ns as f64);
     out.assumed_min_delay_ns = d;
     out.device_span_ns = span(&pairs);
     out.notes.push(format!(

@@ -223,6 +223,14 @@ impl RobotCursor<'_> {
             Vector3::from(self.robot.translation_mm[j]),
             Vector3::from(self.robot.translation_mm[j + 1]),
         );
+        let finite = |k: usize| {
+            self.robot.translation_mm[k].iter().all(|v| v.is_finite())
+                && self.robot.rotation_wxyz[k].iter().all(|v| v.is_finite())
+        };
+        if !(finite(j) && finite(j + 1)) {
+            // A row without a TCP pose (e.g. an MCAP joint state with no pose message).
+            return None;
+        }
         let (r0, r1) = (
             uq(self.robot.rotation_wxyz[j]),
             uq(self.robot.rotation_wxyz[j + 1]),
@@ -402,6 +410,9 @@ impl Problem<'_> {
                 all[1] = d[1];
                 all
             };
+            if !delta.iter().all(|d| d.is_finite()) {
+                return None;
+            }
             apply(s, &delta);
             let moved_s = delta[0].abs() + delta[1].abs() * half_span_s;
             let small = moved_s < 2e-7 && (!full || delta.fixed_rows::<12>(2).norm() < 1e-6);
@@ -516,7 +527,13 @@ pub fn calibrate(
     })?;
 
     // --- Samples -----------------------------------------------------------------------
-    let valid: Vec<usize> = (0..n).filter(|&i| tracker.valid[i]).collect();
+    let valid: Vec<usize> = (0..n)
+        .filter(|&i| {
+            tracker.valid[i]
+                && tracker.translation_mm[i].iter().all(|v| v.is_finite())
+                && tracker.rotation_wxyz[i].iter().all(|v| v.is_finite())
+        })
+        .collect();
     let stride = valid.len().div_ceil(options.max_samples.max(1)).max(1);
     let samples: Vec<Sample> = valid
         .iter()
@@ -561,9 +578,10 @@ pub fn calibrate(
                     - Vector3::from(robot.translation_mm[k - 1]))
                 .norm()
             })
+            .filter(|d| d.is_finite())
             .sum::<f64>()
     };
-    if motion_mm < options.min_motion_mm {
+    if !(motion_mm >= options.min_motion_mm) {
         return Err(format!(
             "too little motion: the blade moves {motion_mm:.1} mm while both streams record (at least {} mm needed)",
             options.min_motion_mm
@@ -602,24 +620,63 @@ pub fn calibrate(
         .ok_or("too few tracker samples overlap the robot log at the seeded time")?;
     let given_rms = (a_given.sum_t2 / a_given.n as f64).sqrt();
     let mut a_final = a_given;
+    // The time block of the inverse normal matrix: from the 14-unknown matrix of the strided
+    // solve when the transforms are fitted (their correlation with the time is counted),
+    // scaled to all samples; else the 2×2 time matrix.
+    let mut time_cov: Option<SMatrix<f64, 2, 2>> = None;
     if options.fit_calibration {
         // Time and both transforms on at most 4,000 strided samples (the 12 transform
-        // unknowns need far fewer than the time), then the time again on all of them.
+        // unknowns need far fewer than the time), then the time again on all of them; on a
+        // copy, kept only when both succeed.
         let k = all.len().div_ceil(4_000).max(1);
         let strided: Vec<Sample> = all.iter().step_by(k).cloned().collect();
-        if problem.solve(&mut state, &strided, true, 30).is_some()
-            && let Some(a) = problem.solve(&mut state, all, false, 30)
+        let mut trial = state;
+        if let Some(full) = problem.solve(&mut trial, &strided, true, 30)
+            && let Some(a) = problem.solve(&mut trial, all, false, 30)
         {
+            let mut h = full.h;
+            for i in 2..14 {
+                let sigma = if (2..5).contains(&i) || (8..11).contains(&i) {
+                    1.0
+                } else {
+                    1000.0
+                };
+                h[(i, i)] += 1.0 / (sigma * sigma);
+            }
+            time_cov = h.try_inverse().map(|c| {
+                c.fixed_view::<2, 2>(0, 0).into_owned() * (full.n as f64 / a.n.max(1) as f64)
+            });
+            state = trial;
             a_final = a;
         }
     }
     let n_used = a_final.n;
     let dof = (6 * n_used).saturating_sub(14).max(1) as f64;
-    let scale2 = (a_final.chi2 / dof).max(1e-12);
-    let h2 = a_final.h.fixed_view::<2, 2>(0, 0).into_owned();
-    let cov = h2.try_inverse().unwrap_or_else(SMatrix::zeros);
-    let formal_offset_ns = (cov[(0, 0)] * scale2).max(0.0).sqrt() * 1e9;
-    let formal_skew_ppm = (cov[(1, 1)] * scale2).max(0.0).sqrt() * 1e6;
+    let scale2 = a_final.chi2 / dof;
+    let cov = time_cov.or_else(|| {
+        a_final
+            .h
+            .fixed_view::<2, 2>(0, 0)
+            .into_owned()
+            .try_inverse()
+    });
+    let (formal_offset_ns, formal_skew_ppm) = match cov {
+        Some(c) if scale2.is_finite() && c[(0, 0)] > 0.0 && c[(1, 1)] > 0.0 => (
+            (c[(0, 0)] * scale2.max(1e-12)).sqrt() * 1e9,
+            (c[(1, 1)] * scale2.max(1e-12)).sqrt() * 1e6,
+        ),
+        _ => {
+            return Err(
+                "the motion does not determine the tracker's time (singular normal matrix)".into(),
+            );
+        }
+    };
+    if !(formal_offset_ns.is_finite()
+        && formal_skew_ppm.is_finite()
+        && state.map.skew_ppm.is_finite())
+    {
+        return Err("the calibration did not converge to finite values".into());
+    }
 
     // --- Windows: the model held, one shift per window -----------------------------------
     let (d0, d1) = (
@@ -628,7 +685,9 @@ pub fn calibrate(
     );
     let mut windows = Vec::new();
     let mut lo = d0;
-    let win = options.window_ns.max(1_000_000_000);
+    // At least 8 windows over the span, so the χ² check has something to count.
+    let win = options.window_ns.min((d1 - d0) / 8).max(1_000_000_000);
+    let huber = 3.0 * (a_final.chi2 / n_used.max(1) as f64).sqrt().max(1e-9);
     while lo < d1 {
         let hi = (lo + win).min(d1 + 1);
         let (i0, i1) = (
@@ -640,7 +699,7 @@ pub fn calibrate(
         let mut info = 0.0;
         let mut cnt = 0;
         for _ in 0..2 {
-            let a = problem.accumulate(&probe, &all[i0..i1], 3.0 * scale2.sqrt(), false);
+            let a = problem.accumulate(&probe, &all[i0..i1], huber, false);
             if a.n < 20 || a.h[(0, 0)] <= 0.0 {
                 cnt = 0;
                 break;
@@ -655,7 +714,7 @@ pub fn calibrate(
             windows.push(WindowShift {
                 t_ref_ns: state.map.to_reference(lo / 2 + hi / 2),
                 shift_ns: shift,
-                sigma_ns: (scale2 / info).sqrt() * 1e9,
+                sigma_ns: (scale2.max(1e-12) / info).sqrt() * 1e9,
                 samples: cnt,
             });
         }

@@ -112,7 +112,12 @@ pub fn align_case(
             )
         })
         .collect();
-    if latency.uncertainty_ns > opts.max_uncertainty_ns {
+    // The latency is measured only when sync events separate it from the clock; without them
+    // it is the assumed `clock.tracker_latency_ms` and the tracker fit above carries the error.
+    let latency_measured = clocks
+        .get("tracker")
+        .is_some_and(|f| f.evidence == Evidence::TrackerSyncsAndMotion);
+    if latency_measured && latency.uncertainty_ns > opts.max_uncertainty_ns {
         over.push(format!(
             "tracker latency ±{:.3} ms",
             latency.uncertainty_ns as f64 * 1e-6
@@ -257,14 +262,15 @@ pub fn fit_case_clocks(
         &opts.motion,
     )
     .map_err(|why| {
-        let evidence = match &pending {
-            Some(p) => format!("no sync events place it ({p}), and the motion-based calibration against the robot failed"),
-            None => "the motion-based calibration against the robot failed".to_string(),
+        let msg = match &pending {
+            Some(p) => format!(
+                "tracker clock: no evidence to align it: no sync events place it ({p}), and the motion-based calibration against the robot failed: {why}"
+            ),
+            None => format!(
+                "tracker clock: the sync events place it, but the motion-based calibration against the robot failed, so its latency cannot be separated: {why}"
+            ),
         };
-        Error::invalid(
-            &streams.tracking.source,
-            format!("tracker clock: no evidence to align it: {evidence}: {why}"),
-        )
+        Error::invalid(&streams.tracking.source, msg)
     })?;
     let m = motion.measured_from_device;
     // The robot clock's own error moves the measurement map with it.
@@ -343,6 +349,7 @@ pub fn fit_case_clocks(
                 pending.as_deref().unwrap_or("no tracker syncs"),
                 l as f64 * 1e-6
             ));
+            // Assumed, not measured: its σ is the measurement time's (not gated).
             (l, m_sigma)
         }
     };

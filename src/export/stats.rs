@@ -50,10 +50,12 @@ fn is_key(name: &str) -> bool {
 /// `a + (b − a)·t` for `t ∈ [0, 1]` without overflow (`b − a` overflows for values near
 /// ±f64::MAX of opposite signs).
 fn lerp(a: f64, b: f64, t: f64) -> f64 {
-    if t <= 0.0 {
+    if t <= 0.0 || a == b {
         a
     } else if t >= 1.0 {
         b
+    } else if (b - a).is_finite() {
+        a + (b - a) * t
     } else {
         a * (1.0 - t) + b * t
     }
@@ -189,8 +191,9 @@ pub fn merge(parts: &[&FieldSketch]) -> Option<FieldStats> {
     );
     let mean_k = parts
         .iter()
-        .map(|p| p.stats.mean / k * (p.stats.count as f64 / n))
-        .sum::<f64>();
+        .map(|p| p.stats.mean / k * p.stats.count as f64)
+        .sum::<f64>()
+        / n;
     let var_k: f64 = parts
         .iter()
         .map(|p| {

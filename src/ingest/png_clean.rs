@@ -84,6 +84,9 @@ pub fn clean_png(bytes: &[u8], limits: &PngLimits) -> std::result::Result<Cleane
     let mut pos = 8usize;
     let mut index = 0usize;
     let mut ended = false;
+    // Order (PNG spec §5.6): IHDR once and first; PLTE at most once, before the image data;
+    // the IDAT chunks consecutive; the kept ancillary chunks before the image data.
+    let (mut plte, mut idat_seen, mut idat_done) = (false, false, false);
     while pos < bytes.len() {
         let at = |what: &str| format!("chunk {index} at byte {pos}: {what}");
         if bytes.len() - pos < 12 {
@@ -112,6 +115,29 @@ pub fn clean_png(bytes: &[u8], limits: &PngLimits) -> std::result::Result<Cleane
                 chunk_name(kind)
             )));
         }
+        if index > 0 && kind == b"IHDR" {
+            return Err(at("a second IHDR"));
+        }
+        if kind == b"IDAT" {
+            if idat_done {
+                return Err(at("IDAT chunks are not consecutive"));
+            }
+            idat_seen = true;
+        } else if idat_seen {
+            idat_done = true;
+        }
+        if kind == b"PLTE" {
+            if plte || idat_seen {
+                return Err(at("PLTE repeated or after the image data"));
+            }
+            plte = true;
+        }
+        if idat_seen && KEPT_ANCILLARY.iter().any(|k| *k == kind) {
+            return Err(at(&format!("{} after the image data", chunk_name(kind))));
+        }
+        if kind == b"IEND" && n != 0 {
+            return Err(at("IEND carries data"));
+        }
         let critical = kind[0].is_ascii_uppercase();
         if critical || KEPT_ANCILLARY.iter().any(|k| *k == kind) {
             if critical && !matches!(kind, b"IHDR" | b"PLTE" | b"IDAT" | b"IEND") {
@@ -132,6 +158,9 @@ pub fn clean_png(bytes: &[u8], limits: &PngLimits) -> std::result::Result<Cleane
         return Err(format!(
             "no IEND chunk after {index} chunks (truncated file)"
         ));
+    }
+    if !idat_seen {
+        return Err("no IDAT chunk: no image data".into());
     }
     // The image stream: zlib, filters and size, decoded in full.
     let mut decoder = png::Decoder::new_with_limits(
@@ -157,6 +186,10 @@ pub fn clean_png(bytes: &[u8], limits: &PngLimits) -> std::result::Result<Cleane
     reader
         .next_frame(&mut buf)
         .map_err(|e| format!("image data: {e}"))?;
+    // The rest of the stream up to IEND (trailing data in the zlib stream, late chunks).
+    reader
+        .finish()
+        .map_err(|e| format!("after the image data: {e}"))?;
     Ok(Cleaned {
         bytes: out,
         dropped,
@@ -239,6 +272,22 @@ mod tests {
         assert_eq!(
             clean_png(&tail, &lim).unwrap().bytes,
             clean_png(&raw, &lim).unwrap().bytes
+        );
+        // A second IHDR; a kept chunk after the image data.
+        let ihdr = raw[8..33].to_vec();
+        let twice = [&raw[..33], &ihdr[..], &raw[33..]].concat();
+        assert!(clean_png(&twice, &lim).unwrap_err().contains("second IHDR"));
+        let iend = raw.len() - 12;
+        let mut body = b"gAMA".to_vec();
+        body.extend_from_slice(&45455u32.to_be_bytes());
+        let mut chunk = 4u32.to_be_bytes().to_vec();
+        chunk.extend_from_slice(&body);
+        chunk.extend_from_slice(&crc32fast::hash(&body).to_be_bytes());
+        let late = [&raw[..iend], &chunk[..], &raw[iend..]].concat();
+        assert!(
+            clean_png(&late, &lim)
+                .unwrap_err()
+                .contains("gAMA after the image data")
         );
         // Limits.
         let tiny = PngLimits {

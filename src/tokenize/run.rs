@@ -250,13 +250,14 @@ pub fn tokenize_case_with(
     let events = &streams.console.events;
     // Robot-base targets go through the tracker: the given hand–eye calibration, else the
     // one the motion-based calibration estimated.
+    // The tolerance of the align stage (registration.json was checked before).
     let tracker_from_base = match &preop.registration.robot_base_from_tracker {
-        Some(t) => t.matrix.to_pose(1e-6).ok(),
+        Some(t) => t.matrix.to_pose(1e-3).ok(),
         None => aligned
             .provenance
             .motion
             .robot_base_from_tracker
-            .to_pose(1e-6)
+            .to_pose(1e-3)
             .ok(),
     }
     .map(|p| p.inverse());
