@@ -581,7 +581,7 @@ pub fn calibrate(
             .filter(|d| d.is_finite())
             .sum::<f64>()
     };
-    if !(motion_mm >= options.min_motion_mm) {
+    if motion_mm.is_nan() || motion_mm < options.min_motion_mm {
         return Err(format!(
             "too little motion: the blade moves {motion_mm:.1} mm while both streams record (at least {} mm needed)",
             options.min_motion_mm
