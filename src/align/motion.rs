@@ -125,6 +125,35 @@ pub struct CalibrationCheck {
     pub tool_correction_deg: f64,
 }
 
+impl CalibrationCheck {
+    /// One line for notes and `inspect`: the corrections and the residuals.
+    pub fn summary(&self) -> String {
+        format!(
+            "robot_base_from_tracker off by {:.2} mm / {:.3}°, blade_from_ee_marker by {:.2} mm / {:.3}° (marker residual {:.3} mm as given, {:.3} mm fitted)",
+            self.base_correction_mm,
+            self.base_correction_deg,
+            self.tool_correction_mm,
+            self.tool_correction_deg,
+            self.given_residual_rms_mm,
+            self.fitted_residual_rms_mm
+        )
+    }
+}
+
+/// The normal matrix with the weak damping of the calibration corrections (1 rad, 1 m):
+/// only directions the motion cannot see stay put.
+fn damped(mut h: SMatrix<f64, 14, 14>) -> SMatrix<f64, 14, 14> {
+    for k in 2..14 {
+        let sigma = if (2..5).contains(&k) || (8..11).contains(&k) {
+            1.0
+        } else {
+            1000.0
+        };
+        h[(k, k)] += 1.0 / (sigma * sigma);
+    }
+    h
+}
+
 /// The result of the calibration.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct MotionCalibration {
@@ -389,18 +418,7 @@ impl Problem<'_> {
             let rms = (a.chi2 / a.n as f64).sqrt();
             huber = 3.0 * rms.max(1e-9);
             let delta = if full {
-                let mut h = a.h;
-                // Weak damping of the calibration corrections (1 rad, 1 m): only directions
-                // the motion cannot see stay put.
-                for k in 2..14 {
-                    let sigma = if (2..5).contains(&k) || (8..11).contains(&k) {
-                        1.0
-                    } else {
-                        1000.0
-                    };
-                    h[(k, k)] += 1.0 / (sigma * sigma);
-                }
-                h.cholesky()?.solve(&-a.g)
+                damped(a.h).cholesky()?.solve(&-a.g)
             } else {
                 let hh = a.h.fixed_view::<2, 2>(0, 0).into_owned();
                 let gg = a.g.fixed_rows::<2>(0).into_owned();
@@ -634,16 +652,7 @@ pub fn calibrate(
         if let Some(full) = problem.solve(&mut trial, &strided, true, 30)
             && let Some(a) = problem.solve(&mut trial, all, false, 30)
         {
-            let mut h = full.h;
-            for i in 2..14 {
-                let sigma = if (2..5).contains(&i) || (8..11).contains(&i) {
-                    1.0
-                } else {
-                    1000.0
-                };
-                h[(i, i)] += 1.0 / (sigma * sigma);
-            }
-            time_cov = h.try_inverse().map(|c| {
+            time_cov = damped(full.h).try_inverse().map(|c| {
                 c.fixed_view::<2, 2>(0, 0).into_owned() * (full.n as f64 / a.n.max(1) as f64)
             });
             state = trial;

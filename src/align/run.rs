@@ -360,15 +360,8 @@ pub fn fit_case_clocks(
         ));
     }
     if let Some(c) = &motion.check {
-        fit.notes.push(format!(
-            "registration against the data: robot_base_from_tracker off by {:.2} mm / {:.3}°, blade_from_ee_marker by {:.2} mm / {:.3}°; marker residual {:.3} mm as given, {:.3} mm fitted",
-            c.base_correction_mm,
-            c.base_correction_deg,
-            c.tool_correction_mm,
-            c.tool_correction_deg,
-            c.given_residual_rms_mm,
-            c.fitted_residual_rms_mm
-        ));
+        fit.notes
+            .push(format!("registration against the motion: {}", c.summary()));
     }
     clocks.pending.retain(|(s, _)| s != "tracker");
     match clocks.fits.iter_mut().find(|f| f.stream == "tracker") {

@@ -916,15 +916,7 @@ fn inspect(dir: &std::path::Path, json: bool) -> anyhow::Result<()> {
                 a.timeline.grid.step_ns / 1_000_000
             );
             if let Some(c) = &m.check {
-                outln!(
-                    "registration against the motion: robot_base_from_tracker off by {:.2} mm / {:.3}°, blade_from_ee_marker by {:.2} mm / {:.3}° (marker residual {:.3} mm as given, {:.3} mm fitted)",
-                    c.base_correction_mm,
-                    c.base_correction_deg,
-                    c.tool_correction_mm,
-                    c.tool_correction_deg,
-                    c.given_residual_rms_mm,
-                    c.fitted_residual_rms_mm
-                );
+                outln!("registration against the motion: {}", c.summary());
             }
         }
         Err(e) => outln!("align: {e}"),
