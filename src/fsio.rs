@@ -1,6 +1,8 @@
 //! Atomic file writes: the bytes go to a hidden temporary file in the destination folder
 //! (`.<name>.tmp-<pid>`), which is renamed over the destination, so a reader never sees a
-//! half-written file and an interrupted run leaves the previous file intact.
+//! half-written file and an interrupted run leaves the previous file intact. The file is
+//! flushed to disk before the rename and its folder after it, so a rename that survived a
+//! power loss names complete bytes.
 
 use std::path::Path;
 
@@ -17,14 +19,44 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         .map(|n| n.to_string_lossy().into_owned())
         .ok_or_else(|| Error::invalid(path, "not a file name"))?;
     let tmp = path.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
-    if let Err(e) = std::fs::write(&tmp, bytes) {
+    let written = (|| {
+        use std::io::Write as _;
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()
+    })();
+    if let Err(e) = written {
         let _ = std::fs::remove_file(&tmp);
         return Err(Error::io(&tmp, e));
     }
     std::fs::rename(&tmp, path).map_err(|e| {
         let _ = std::fs::remove_file(&tmp);
         Error::io(path, e)
-    })
+    })?;
+    sync_dir(dir)
+}
+
+/// Flushes a folder's entries (a rename or a new file in it) to disk. A no-op where
+/// folders cannot be opened as files (Windows).
+pub fn sync_dir(dir: &Path) -> Result<()> {
+    let dir = if dir.as_os_str().is_empty() {
+        Path::new(".")
+    } else {
+        dir
+    };
+    if cfg!(unix) {
+        std::fs::File::open(dir)
+            .and_then(|d| d.sync_all())
+            .at(dir)?;
+    }
+    Ok(())
+}
+
+/// Flushes a file's bytes to disk.
+pub fn sync_file(path: &Path) -> Result<()> {
+    std::fs::File::open(path)
+        .and_then(|f| f.sync_all())
+        .at(path)
 }
 
 #[cfg(test)]

@@ -219,3 +219,270 @@ fn finding_06_broken_pngs_are_refused_naming_the_file() {
         assert!(!r.stderr.contains("panicked"), "{}", r.stderr);
     }
 }
+
+/// A secret for the subject pseudonyms (tests only).
+const SUBJECT_KEY: (&str, &str) = ("ARTHROCUT_SUBJECT_KEY", "0123456789abcdef0123456789abcdef");
+
+/// Finding 2: a refused build had already changed the dataset (shards and exports of a
+/// build refused for other settings, or for one subject in two splits). Now a case is built
+/// into a staging folder and committed only after every check: a refusal leaves every byte
+/// of the dataset as it was.
+#[test]
+fn finding_02_a_refused_build_leaves_the_dataset_as_it_was() {
+    let tmp = tempdir();
+    let a = fixture_copy(&tmp.path().join("a"), "AC-A", Some("S1"));
+    let b = fixture_copy(&tmp.path().join("b"), "AC-B", Some("S2"));
+    let ds = tmp.path().join("ds");
+    let d = ds.to_str().unwrap();
+    for c in [&a, &b] {
+        let r = arthrocut_env(&["build", c.to_str().unwrap(), "--out", d], &[SUBJECT_KEY]);
+        assert!(r.ok, "{}", r.stderr);
+    }
+    let before = snapshot(&ds);
+
+    // Other settings than the dataset's.
+    let r = arthrocut_env(
+        &[
+            "build",
+            a.to_str().unwrap(),
+            "--out",
+            d,
+            "--horizon",
+            "2",
+            "--force",
+        ],
+        &[SUBJECT_KEY],
+    );
+    assert!(!r.ok && r.stderr.contains("other settings"), "{}", r.stderr);
+    assert!(
+        snapshot(&ds) == before,
+        "the refused build changed the dataset"
+    );
+
+    // One subject in two splits: case B becomes subject S1, pinned to another split.
+    let splits = tmp.path().join("splits.toml");
+    let split_of = |id: &str| -> String {
+        let m: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(ds.join("manifest.json")).unwrap()).unwrap();
+        m["case_info"][id]["split"].as_str().unwrap().to_string()
+    };
+    let other = ["train", "val", "test"]
+        .into_iter()
+        .find(|s| *s != split_of("AC-A"))
+        .unwrap();
+    std::fs::write(
+        &splits,
+        format!(
+            "[overrides]\nAC-B = \"{other}\"\nAC-A = \"{}\"\n",
+            split_of("AC-A")
+        ),
+    )
+    .unwrap();
+    let toml = b.join("case.toml");
+    let text = std::fs::read_to_string(&toml)
+        .unwrap()
+        .replace("\"S2\"", "\"S1\"");
+    std::fs::write(&toml, text).unwrap();
+    // The dataset must be rebuilt with this split file for the settings to agree: start
+    // from one built with it.
+    let ds2 = tmp.path().join("ds2");
+    let d2 = ds2.to_str().unwrap();
+    let s = splits.to_str().unwrap();
+    let r = arthrocut_env(
+        &["build", a.to_str().unwrap(), "--out", d2, "--splits", s],
+        &[SUBJECT_KEY],
+    );
+    assert!(r.ok, "{}", r.stderr);
+    let before2 = snapshot(&ds2);
+    let r = arthrocut_env(
+        &["build", b.to_str().unwrap(), "--out", d2, "--splits", s],
+        &[SUBJECT_KEY],
+    );
+    assert!(!r.ok && r.stderr.contains("split"), "{}", r.stderr);
+    assert!(
+        snapshot(&ds2) == before2,
+        "the refused build changed the dataset"
+    );
+    assert!(
+        !ds2.join(format!("exports/messages/{other}/AC-B.jsonl"))
+            .exists(),
+        "the refused case's export is on disk"
+    );
+    for (dataset, label) in [(d, "ds"), (d2, "ds2")] {
+        let r = arthrocut(&["validate", dataset]);
+        assert!(r.ok, "{label}: {}{}", r.stdout, r.stderr);
+    }
+}
+
+/// Finding 3: a second case folder with the same `case_id` silently replaced the first in
+/// `build`. Now a case id is bound to its source folder: another source is refused unless
+/// `--force`.
+#[test]
+fn finding_03_the_same_id_from_another_folder_is_refused() {
+    let tmp = tempdir();
+    let a = fixture_copy(&tmp.path().join("a"), "AC-SAME", None);
+    let b = fixture_copy(&tmp.path().join("b"), "AC-SAME", None);
+    let ds = tmp.path().join("ds");
+    let d = ds.to_str().unwrap();
+    let r = arthrocut(&["build", a.to_str().unwrap(), "--out", d]);
+    assert!(r.ok, "{}", r.stderr);
+    let before = snapshot(&ds);
+    let r = arthrocut(&["build", b.to_str().unwrap(), "--out", d]);
+    assert!(!r.ok, "a second folder with the same id was built");
+    assert!(
+        r.stderr.contains("AC-SAME")
+            && r.stderr.contains("another case folder")
+            && r.stderr.contains("--force"),
+        "{}",
+        r.stderr
+    );
+    assert!(snapshot(&ds) == before);
+    // The same folder again is the same source; --force replaces.
+    let r = arthrocut(&["build", a.to_str().unwrap(), "--out", d, "--force"]);
+    assert!(r.ok, "{}", r.stderr);
+    let r = arthrocut(&["build", b.to_str().unwrap(), "--out", d, "--force"]);
+    assert!(r.ok, "{}", r.stderr);
+}
+
+/// Finding 8: with `images/<id>` a symbolic link to another folder, `build` deleted the
+/// files in that folder. Now nothing is written or removed through a link in the dataset.
+#[cfg(unix)]
+#[test]
+fn finding_08_nothing_outside_the_dataset_is_deleted() {
+    let tmp = tempdir();
+    let ds = tmp.path().join("ds");
+    let d = ds.to_str().unwrap();
+    let c = fixture();
+    let r = arthrocut(&["build", c.to_str().unwrap(), "--out", d]);
+    assert!(r.ok, "{}", r.stderr);
+    let outside = tmp.path().join("precious");
+    std::fs::create_dir_all(&outside).unwrap();
+    std::fs::write(outside.join("keep.png"), b"mine").unwrap();
+    std::fs::write(outside.join("rgb_00023498.png"), b"also mine").unwrap();
+    let images = ds.join("images/AC-B3B6369F");
+    std::fs::remove_dir_all(&images).unwrap();
+    std::os::unix::fs::symlink(&outside, &images).unwrap();
+    // A symlink loop inside the dataset, which the temporary-file sweep must not follow.
+    std::os::unix::fs::symlink(ds.join("shards"), ds.join("shards/loop")).unwrap();
+    let r = arthrocut(&["build", c.to_str().unwrap(), "--out", d, "--force"]);
+    assert!(!r.ok, "built through a link");
+    assert!(r.stderr.contains("symbolic link"), "{}", r.stderr);
+    assert_eq!(std::fs::read(outside.join("keep.png")).unwrap(), b"mine");
+    assert_eq!(
+        std::fs::read(outside.join("rgb_00023498.png")).unwrap(),
+        b"also mine"
+    );
+    assert_eq!(std::fs::read_dir(&outside).unwrap().count(), 2);
+}
+
+/// Finding 11: the subject hash was keyed with the public default split key, so a 7-digit
+/// subject id came back by trying every value. Now a case naming a subject needs a secret
+/// key, or the explicit opt-in that says the pseudonym is reversible.
+#[test]
+fn finding_11_subject_pseudonyms_need_a_secret() {
+    let tmp = tempdir();
+    let a = fixture_copy(&tmp.path().join("a"), "AC-K", Some("4711815"));
+    let c = a.to_str().unwrap();
+    let ds = tmp.path().join("ds");
+    let d = ds.to_str().unwrap();
+    let r = arthrocut(&["build", c, "--out", d]);
+    assert!(!r.ok && r.stderr.contains("--subject-key"), "{}", r.stderr);
+    assert!(!ds.join("manifest.json").exists());
+
+    let subject_hash = |ds: &std::path::Path| -> String {
+        let m: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(ds.join("manifest.json")).unwrap()).unwrap();
+        m["case_info"]["AC-K"]["subject_hash"]
+            .as_str()
+            .unwrap()
+            .to_string()
+    };
+    // With a secret, the pseudonym is not the public-key hash of the subject.
+    let r = arthrocut_env(&["build", c, "--out", d], &[SUBJECT_KEY]);
+    assert!(r.ok, "{}", r.stderr);
+    let keyed = subject_hash(&ds);
+    let public = arthrocut::export::splits::SplitConfig::default().subject_hash("4711815");
+    assert_ne!(keyed, public);
+    let m = std::fs::read_to_string(ds.join("manifest.json")).unwrap();
+    assert!(m.contains("\"subject_key\": \"secret "), "{m}");
+    assert!(!m.contains(SUBJECT_KEY.1));
+    // The opt-in gives the reversible hash and says so in the settings.
+    let ds2 = tmp.path().join("ds2");
+    let r = arthrocut(&[
+        "build",
+        c,
+        "--out",
+        ds2.to_str().unwrap(),
+        "--public-subject-hash",
+    ]);
+    assert!(r.ok, "{}", r.stderr);
+    assert_eq!(subject_hash(&ds2), public);
+    // A short key is refused.
+    let r = arthrocut_env(
+        &["build", c, "--out", d],
+        &[("ARTHROCUT_SUBJECT_KEY", "short")],
+    );
+    assert!(!r.ok && r.stderr.contains("32"), "{}", r.stderr);
+}
+
+/// Finding 14: leftovers and durability. A kill left `.tmp` files that a rerun skipping
+/// every case kept, and a damaged manifest blocked every build, `--force` included.
+#[test]
+fn finding_14_leftovers_are_swept_and_a_damaged_manifest_is_repaired() {
+    let tmp = tempdir();
+    let root = tmp.path().join("cases");
+    fixture_copy(&root.join("a"), "AC-A", None);
+    let ds = tmp.path().join("ds");
+    let (r_, d) = (root.to_str().unwrap(), ds.to_str().unwrap());
+    let r = arthrocut(&["build-all", r_, "--out", d]);
+    assert!(r.ok, "{}", r.stderr);
+    let clean = snapshot(&ds);
+    // What a killed writer leaves: a temporary file of a dead process and a staging folder.
+    let dead = 4_000_000; // above Linux's pid_max
+    std::fs::write(
+        ds.join(format!("shards/tast/.AC-A.parquet.tmp-{dead}")),
+        b"half",
+    )
+    .unwrap();
+    std::fs::create_dir_all(ds.join(format!(".staging/{dead}-0-AC-A/shards"))).unwrap();
+    std::fs::write(ds.join(format!(".staging/{dead}-0-AC-A/shards/x")), b"half").unwrap();
+    let r = arthrocut(&["build-all", r_, "--out", d]);
+    assert!(
+        r.ok && r.stdout.contains("skipped"),
+        "{}{}",
+        r.stdout,
+        r.stderr
+    );
+    assert!(
+        snapshot(&ds) == clean,
+        "leftovers remain after a rerun that skipped every case"
+    );
+
+    // An empty manifest: refused with the way out, then repaired byte for byte.
+    std::fs::write(ds.join("manifest.json"), b"").unwrap();
+    let r = arthrocut(&["build-all", r_, "--out", d]);
+    assert!(
+        !r.ok && format!("{}{}", r.stdout, r.stderr).contains("arthrocut repair"),
+        "{}{}",
+        r.stdout,
+        r.stderr
+    );
+    let r = arthrocut(&["repair", d]);
+    assert!(r.ok, "{}", r.stderr);
+    let mut repaired = snapshot(&ds);
+    assert!(repaired.remove("manifest.json.damaged").is_some());
+    assert!(
+        repaired == clean,
+        "the repaired manifest differs from the built one"
+    );
+    // A truncated one: --force rebuilds through it.
+    let m = std::fs::read(ds.join("manifest.json")).unwrap();
+    std::fs::write(ds.join("manifest.json"), &m[..m.len() / 2]).unwrap();
+    std::fs::remove_file(ds.join("manifest.json.damaged")).unwrap();
+    let r = arthrocut(&["build-all", r_, "--out", d, "--force"]);
+    assert!(r.ok, "{}{}", r.stdout, r.stderr);
+    assert!(
+        snapshot(&ds) == clean,
+        "a forced rebuild through a damaged manifest differs"
+    );
+}

@@ -242,6 +242,13 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Rebuild a damaged manifest.json from the case records (each lists its shards and
+    /// files with their BLAKE3); cases whose files are missing or changed are left out, to
+    /// be rebuilt. The damaged manifest is kept as manifest.json.damaged.
+    Repair {
+        /// Dataset folder.
+        dataset: PathBuf,
+    },
     /// Measure reader throughput on a case (use a `bench` profile case).
     Bench {
         /// Case folder.
@@ -425,6 +432,24 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             dataset.options()?,
         ),
         Command::Validate { dataset, json } => validate(&dataset, json),
+        Command::Repair { dataset } => {
+            let r = crate::export::build::repair_manifest(&dataset)?;
+            if let Some(k) = &r.kept_damaged {
+                outln!(
+                    "the damaged manifest is kept as {}",
+                    dataset.join(k).display()
+                );
+            }
+            outln!(
+                "{}: manifest rebuilt with {} case(s)",
+                dataset.join("manifest.json").display(),
+                r.cases.len()
+            );
+            for (id, why) in &r.dropped {
+                outln!("  left out {id}: {why} (rebuild it)");
+            }
+            Ok(())
+        }
         Command::Report { dataset, case, out } => report(&dataset, case.as_deref(), out.as_deref()),
         Command::Schemas { out } => {
             for p in crate::export::schema::write_shard_schemas(&out)? {
@@ -637,6 +662,14 @@ pub struct DatasetArgs {
     /// documented estimate, docs/tokens.md §Samples).
     #[arg(long)]
     tokenizer: Option<PathBuf>,
+    /// Secret keying the subject pseudonyms (a file of ≥ 32 random bytes; else the
+    /// ARTHROCUT_SUBJECT_KEY environment variable). Needed when a case names a `subject`.
+    #[arg(long)]
+    subject_key: Option<PathBuf>,
+    /// Hash subjects with the public split key instead of a secret: the pseudonyms can then be
+    /// reversed for short ids by trying every value.
+    #[arg(long)]
+    public_subject_hash: bool,
 }
 
 impl DatasetArgs {
@@ -665,6 +698,10 @@ impl DatasetArgs {
         if let Some(s) = &self.splits {
             o.splits = crate::export::splits::SplitConfig::read(s)?;
         }
+        o.splits.subject_key = crate::export::splits::SubjectKey::resolve(
+            self.subject_key.as_deref(),
+            self.public_subject_hash,
+        )?;
         o.exclude_failing = self.exclude_failing;
         o.accept_uncertain_clocks = self.accept_uncertain_clocks;
         if let Some(c) = &self.curation {
@@ -686,6 +723,9 @@ fn build(
 ) -> anyhow::Result<()> {
     use crate::export::build_all::{CaseBuild, build_or_skip};
     let t = Instant::now();
+    if dataset.exists() {
+        crate::export::build::sweep_temporaries(dataset)?;
+    }
     let spinner = build_all::progress(None);
     let stage = |s: &'static str| spinner.set_message(format!("{}: {s}", case.display()));
     let built = build_or_skip(case, dataset, force, options, &stage);

@@ -97,6 +97,10 @@ pub struct CaseEntry {
     pub split: String,
     /// Keyed hash of the subject key (cases of one patient share it).
     pub subject_hash: String,
+    /// Keyed hash of the case folder it was built from ([`source_id`]): another folder with
+    /// the same case id is refused unless `--force`.
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub source: String,
     /// Samples kept.
     pub samples: u64,
     /// Samples dropped by curation.
@@ -162,6 +166,10 @@ pub struct DatasetSettings {
     /// (`--accept-uncertain-clocks`; each such case's flags name the fit).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub accept_uncertain_clocks: bool,
+    /// What keys the subject pseudonyms: `public` or `secret <fingerprint>`
+    /// ([`super::splits::SubjectKey::label`]).
+    #[serde(default)]
+    pub subject_key: String,
 }
 
 /// `manifest.json`.
@@ -208,7 +216,7 @@ pub struct Manifest {
 }
 
 impl Manifest {
-    fn empty() -> Manifest {
+    pub(crate) fn empty() -> Manifest {
         let doc = crate::tokenize::registry::registry_doc();
         Manifest {
             dataset_version: DATASET_VERSION,
@@ -306,8 +314,15 @@ pub fn sweep_temporaries(dataset: &Path) -> Result<usize> {
         };
         for e in entries.flatten() {
             let p = e.path();
-            if p.is_dir() {
-                dirs.push(p);
+            // Never through a symbolic link (`file_type` does not follow one).
+            let Ok(t) = e.file_type() else { continue };
+            if t.is_dir() {
+                if e.file_name() != super::commit::STAGING_DIR {
+                    dirs.push(p);
+                }
+                continue;
+            }
+            if !t.is_file() {
                 continue;
             }
             let name = e.file_name().to_string_lossy().into_owned();
@@ -493,6 +508,7 @@ impl BuildOptions {
                 .to_string(),
             exclude_failing: self.exclude_failing,
             accept_uncertain_clocks: self.accept_uncertain_clocks,
+            subject_key: self.splits.subject_key.label(),
         }
     }
 }
@@ -502,17 +518,58 @@ pub fn build_case(case_dir: &Path, dataset: &Path) -> Result<BuildReport> {
     build_case_with(case_dir, dataset, &BuildOptions::default())
 }
 
-/// Builds one case into `dataset` (created if missing) and updates its manifest.
+/// Builds one case into `dataset` (created if missing) and commits it: see [`stage_case`]
+/// and [`StagedCase::commit`].
 pub fn build_case_with(
     case_dir: &Path,
     dataset: &Path,
     options: &BuildOptions,
 ) -> Result<BuildReport> {
-    let mut times = StageTimes::default();
-    options.samples.check().map_err(Error::Config)?;
     if dataset.exists() {
         sweep_temporaries(dataset)?;
     }
+    stage_case(case_dir, dataset, options)?.commit(dataset, options, &CommitOptions::default())
+}
+
+/// How a staged case enters the dataset.
+#[derive(Debug, Clone, Default)]
+pub struct CommitOptions {
+    /// The [`super::build_all::input_hash`] of the case's inputs, recorded with the commit
+    /// (the skip check of `build-all`).
+    pub inputs: Option<String>,
+    /// Replace a case of the same id built from another case folder (`--force`).
+    pub replace_other_source: bool,
+}
+
+/// A case built into a staging folder of the dataset ([`super::commit::Staging`]), not yet
+/// part of it.
+pub struct StagedCase {
+    staging: super::commit::Staging,
+    report: BuildReport,
+    record: serde_json::Value,
+    files: Vec<FileEntry>,
+    case_entry: CaseEntry,
+    exclusions: Vec<Exclusion>,
+    settings: DatasetSettings,
+}
+
+impl StagedCase {
+    /// Case id.
+    pub fn case_id(&self) -> &str {
+        &self.report.case_id
+    }
+}
+
+/// Runs a case through every stage and writes all of its files (shards, images, trainer
+/// exports, series) into a staging folder of `dataset`; the dataset itself is untouched.
+pub fn stage_case(case_dir: &Path, dataset: &Path, options: &BuildOptions) -> Result<StagedCase> {
+    let mut times = StageTimes::default();
+    options.samples.check().map_err(Error::Config)?;
+    let declared = crate::ingest::case::CaseManifest::read(case_dir)?.subject;
+    options
+        .splits
+        .check_subject_key(declared.as_deref())
+        .map_err(|m| Error::invalid(case_dir.join("case.toml"), m))?;
     let align = crate::align::timeline::AlignOptions {
         accept_uncertain_clocks: options.accept_uncertain_clocks,
         ..Default::default()
@@ -525,10 +582,13 @@ pub fn build_case_with(
 
     let t = Instant::now();
     let id = case.manifest.case_id.clone();
+    std::fs::create_dir_all(dataset).at(dataset)?;
+    let staging = super::commit::Staging::new(dataset, &id)?;
+    let stage = staging.root.as_path();
     let opts = ParquetOptions::default();
     let hash = crate::tokenize::registry::registry_doc().hash;
     let dir = |family: &str| -> Result<PathBuf> {
-        let d = dataset.join("shards").join(family);
+        let d = stage.join("shards").join(family);
         std::fs::create_dir_all(&d).at(&d)?;
         Ok(d.join(format!("{id}.parquet")))
     };
@@ -650,7 +710,7 @@ pub fn build_case_with(
                 &job.meta,
                 &job.opts,
             )?;
-            Ok((entry(dataset, job.family, &id, job.version, info), sketch))
+            Ok((entry(stage, job.family, &id, job.version, info), sketch))
         })
         .collect::<Result<_>>()?;
     let mut sketches = super::stats::CaseSketches::new();
@@ -662,16 +722,19 @@ pub fn build_case_with(
         shards.push(e);
     }
     let mut files = Vec::new();
-    files.extend(write_sample_images(dataset, &id, &prepared, &cs.samples)?);
+    files.extend(write_sample_images(stage, &id, &prepared, &cs.samples)?);
     let exports =
-        super::trainer::write_trainer_exports(dataset, &prepared, split, &cs, &options.template)?;
+        super::trainer::write_trainer_exports(stage, &prepared, split, &cs, &options.template)?;
     for rel in [&exports.qwen_vl, &exports.messages, &exports.llamafactory] {
-        files.push(FileEntry::of(dataset, rel, &id)?);
+        files.push(FileEntry::of(stage, rel, &id)?);
     }
+    write_atomic(
+        &stage.join(format!("cases/{id}.series.json")),
+        (serde_json::to_string(&series).map_err(|e| Error::Config(e.to_string()))? + "\n")
+            .as_bytes(),
+    )?;
 
-    // The case record: QA and provenance.
-    let cases_dir = dataset.join("cases");
-    std::fs::create_dir_all(&cases_dir).at(&cases_dir)?;
+    // The case record: QA and provenance (its manifest entry is added at the commit).
     let record = serde_json::json!({
         "case_id": id,
         "knee_side": case.manifest.knee_side,
@@ -694,20 +757,10 @@ pub fn build_case_with(
         "stats": sketches,
         "curation": { "flags": flags },
     });
-    let rel = format!("cases/{id}.json");
-    write_atomic(
-        &dataset.join(&rel),
-        (serde_json::to_string_pretty(&record).map_err(|e| Error::Config(e.to_string()))? + "\n")
-            .as_bytes(),
-    )?;
-    write_atomic(
-        &dataset.join(format!("cases/{id}.series.json")),
-        (serde_json::to_string(&series).map_err(|e| Error::Config(e.to_string()))? + "\n")
-            .as_bytes(),
-    )?;
     let case_entry = CaseEntry {
         split: split.into(),
         subject_hash: options.splits.subject_hash(&subject),
+        source: source_id(case_dir, &options.splits),
         samples: cs.samples.len() as u64,
         samples_excluded: cs.excluded.len() as u64,
         qa: serde_json::json!({
@@ -718,114 +771,122 @@ pub fn build_case_with(
             "exclusions": cs.excluded,
         }),
     };
-
-    update_manifest(
-        dataset,
-        &id,
-        rel,
-        shards.clone(),
+    times.export_s = t.elapsed().as_secs_f64();
+    Ok(StagedCase {
+        report: BuildReport {
+            case_id: id.clone(),
+            shards,
+            times,
+            qa: tokens.qa.clone(),
+            split: split.into(),
+            samples: cs.samples.len(),
+            packs: packs.len(),
+            samples_excluded: cs.excluded.len(),
+            flags,
+        },
+        exclusions: exclusions_of(&id, &cs.excluded),
+        staging,
+        record,
         files,
         case_entry,
-        exclusions_of(&id, &cs.excluded),
-        &settings,
-        options,
-    )?;
-    times.export_s = t.elapsed().as_secs_f64();
-    Ok(BuildReport {
-        case_id: id,
-        shards,
-        times,
-        qa: tokens.qa.clone(),
-        split: split.into(),
-        samples: cs.samples.len(),
-        packs: packs.len(),
-        samples_excluded: cs.excluded.len(),
-        flags,
+        settings,
     })
 }
 
-/// Name of the lock file that serializes manifest updates (`docs/shards.md` §Concurrency).
-pub const MANIFEST_LOCK: &str = ".manifest.lock";
-
-/// Runs `edit` on `DATASET/manifest.json` (an empty manifest when there is none) and writes
-/// the result atomically, holding an exclusive lock on `DATASET/.manifest.lock` throughout,
-/// so builds in other threads or processes never lose each other's entries. A dataset built
-/// with another token registry is refused; an error from `edit` leaves the manifest as it was.
-pub fn with_manifest_locked(
-    dataset: &Path,
-    edit: impl FnOnce(&mut Manifest) -> Result<()>,
-) -> Result<()> {
-    std::fs::create_dir_all(dataset).at(dataset)?;
-    let manifest_path = dataset.join("manifest.json");
-    let lock_path = dataset.join(MANIFEST_LOCK);
-    let lock = std::fs::OpenOptions::new()
-        .create(true)
-        .truncate(false)
-        .write(true)
-        .open(&lock_path)
-        .at(&lock_path)?;
-    lock.lock().at(&lock_path)?; // released when `lock` is dropped
-    let mut manifest = match Manifest::read(dataset) {
-        Ok(m) => m,
-        Err(Error::Io { .. }) => Manifest::empty(),
-        Err(e) => return Err(e),
-    };
-    let fresh = Manifest::empty();
-    if manifest.registry_hash != fresh.registry_hash {
-        return Err(Error::invalid(
-            &manifest_path,
-            format!(
-                "the dataset was built with token registry {}, this arthrocut has {}: build into a new dataset",
-                manifest.registry_hash, fresh.registry_hash
-            ),
-        ));
-    }
-    manifest.schema_versions = fresh.schema_versions;
-    manifest.tool_version = fresh.tool_version;
-    edit(&mut manifest)?;
-    write_atomic(
-        &manifest_path,
-        (serde_json::to_string_pretty(&manifest).map_err(|e| Error::Config(e.to_string()))? + "\n")
-            .as_bytes(),
+/// The identity of a case's source: a keyed hash of its case folder's canonical path (the
+/// path itself may name a patient). A second folder with the same case id is another source.
+pub fn source_id(case_dir: &Path, splits: &super::splits::SplitConfig) -> String {
+    let path = std::fs::canonicalize(case_dir).unwrap_or_else(|_| case_dir.to_path_buf());
+    splits.keyed(
+        "arthrocut 2026 case source",
+        path.to_string_lossy().as_bytes(),
     )
 }
 
-/// Replaces case `id`'s entries in the manifest (keeping every other case's), forgets its
-/// input hash (recorded again once the build is known complete), checks that the dataset's
-/// settings and splits agree, and refreshes the dataset-wide files (`template.toml`,
-/// `dataset_info.json`) and statistics — all under the manifest lock.
-#[allow(clippy::too_many_arguments)]
-fn update_manifest(
-    dataset: &Path,
-    id: &str,
-    record_rel: String,
-    shards: Vec<ShardEntry>,
-    files: Vec<FileEntry>,
-    case_entry: CaseEntry,
-    exclusions: Vec<Exclusion>,
-    settings: &DatasetSettings,
-    options: &BuildOptions,
-) -> Result<()> {
-    let manifest_path = dataset.join("manifest.json");
-    with_manifest_locked(dataset, |manifest| {
-        let others = manifest.cases.keys().any(|c| c != id);
+/// What a case record holds so that a damaged manifest can be rebuilt from the records
+/// ([`repair_manifest`]): everything the manifest lists for the case.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RecordedEntry {
+    /// Split, subject hash, source and QA.
+    pub case: CaseEntry,
+    /// The case's shards.
+    pub shards: Vec<ShardEntry>,
+    /// The case's other files.
+    pub files: Vec<FileEntry>,
+    /// Samples curation dropped.
+    pub exclusions: Vec<Exclusion>,
+    /// The settings it was built with.
+    pub settings: DatasetSettings,
+    /// The input hash recorded with it, if any.
+    #[serde(default)]
+    pub inputs: Option<String>,
+}
+
+impl StagedCase {
+    /// Commits the staged case into `dataset` as one transaction
+    /// ([`super::commit`]): under the manifest lock, the checks run first (the dataset's
+    /// settings, one subject in one split, the case's source), and a refusal leaves the
+    /// dataset as it was; then the case's files replace its earlier ones and the manifest
+    /// is written. Also refreshes the dataset-wide files (`template.toml`,
+    /// `dataset_info.json`) and, with `options.merge_stats`, the statistics.
+    pub fn commit(
+        self,
+        dataset: &Path,
+        options: &BuildOptions,
+        commit: &CommitOptions,
+    ) -> Result<BuildReport> {
+        let t = Instant::now();
+        let StagedCase {
+            staging,
+            mut report,
+            mut record,
+            files,
+            case_entry,
+            exclusions,
+            settings,
+        } = self;
+        let id = report.case_id.clone();
+        let stage = staging.root.clone();
+        let manifest_path = dataset.join("manifest.json");
+        let record_rel = format!("cases/{id}.json");
+        let _lock = lock_dataset(dataset)?;
+        let old = read_manifest_for_update(dataset, commit.replace_other_source)?;
+        let mut manifest = old.clone();
+        let others = manifest.cases.keys().any(|c| c != &id);
         if let Some(have) = &manifest.settings
-            && have != settings
+            && have != &settings
             && others
         {
             return Err(Error::invalid(
                 &manifest_path,
                 format!(
-                    "the dataset's other cases were built with other settings (sample options, template or split file): {} vs {}; build into a new dataset",
+                    "the dataset's other cases were built with other settings (sample options, template, split file or subject key): {} vs {}; build into a new dataset",
                     serde_json::to_string(have).unwrap_or_default(),
-                    serde_json::to_string(settings).unwrap_or_default()
+                    serde_json::to_string(&settings).unwrap_or_default()
+                ),
+            ));
+        }
+        if let Some(have) = manifest.case_info.get(&id)
+            && !have.source.is_empty()
+            && have.source != case_entry.source
+            && !commit.replace_other_source
+        {
+            return Err(Error::invalid(
+                &manifest_path,
+                format!(
+                    "case id {id} is already in this dataset, built from another case folder: \
+                     give this case its own case_id in case.toml, or pass --force to replace \
+                     the other case"
                 ),
             ));
         }
         manifest.settings = Some(settings.clone());
-        manifest.cases.insert(id.to_string(), record_rel);
-        manifest.inputs.remove(id);
-        manifest.case_info.insert(id.to_string(), case_entry);
+        manifest.cases.insert(id.clone(), record_rel.clone());
+        match &commit.inputs {
+            Some(h) => manifest.inputs.insert(id.clone(), h.clone()),
+            None => manifest.inputs.remove(&id),
+        };
+        manifest.case_info.insert(id.clone(), case_entry.clone());
         super::splits::check_subjects(
             manifest
                 .case_info
@@ -838,56 +899,311 @@ fn update_manifest(
             *manifest.split_sizes.entry(e.split.clone()).or_insert(0) += 1;
         }
         manifest.shards.retain(|s| s.case_id != id);
-        manifest.shards.extend(shards);
+        manifest.shards.extend(report.shards.iter().cloned());
         manifest.exclusions.retain(|x| x.case_id != id);
-        manifest.exclusions.extend(exclusions);
+        manifest.exclusions.extend(exclusions.iter().cloned());
         manifest
             .shards
             .sort_by(|a, b| (&a.family, &a.case_id).cmp(&(&b.family, &b.case_id)));
 
-        // Dataset-wide files.
+        // Dataset-wide files, staged with the case.
         write_atomic(
-            &dataset.join("template.toml"),
+            &stage.join("template.toml"),
             options.template_text.as_bytes(),
         )?;
         let splits: std::collections::BTreeSet<String> =
             manifest.split_sizes.keys().cloned().collect();
         let info = super::trainer::dataset_info(&splits);
         write_atomic(
-            &dataset.join("dataset_info.json"),
+            &stage.join("dataset_info.json"),
             (serde_json::to_string_pretty(&info).map_err(|e| Error::Config(e.to_string()))? + "\n")
                 .as_bytes(),
         )?;
         manifest
             .files
             .retain(|f| f.case_id != id && !f.case_id.is_empty());
-        manifest.files.extend(files);
+        manifest.files.extend(files.iter().cloned());
         for rel in ["template.toml", "dataset_info.json"] {
-            manifest.files.push(FileEntry::of(dataset, rel, "")?);
+            manifest.files.push(FileEntry::of(&stage, rel, "")?);
         }
         manifest.files.sort_by(|a, b| a.path.cmp(&b.path));
+
+        // The record, with what the manifest now lists for the case.
+        record["manifest_entry"] = serde_json::to_value(RecordedEntry {
+            case: case_entry,
+            shards: report.shards.clone(),
+            files,
+            exclusions,
+            settings,
+            inputs: commit.inputs.clone(),
+        })
+        .map_err(|e| Error::Config(e.to_string()))?;
+        write_atomic(
+            &stage.join(&record_rel),
+            (serde_json::to_string_pretty(&record).map_err(|e| Error::Config(e.to_string()))?
+                + "\n")
+                .as_bytes(),
+        )?;
         manifest.stats = if options.merge_stats {
-            dataset_stats(dataset, manifest)?
+            let mut records = BTreeMap::new();
+            records.insert(id.clone(), stage.join(&record_rel));
+            dataset_stats(dataset, &manifest, &records)?
         } else {
             BTreeMap::new()
         };
+
+        // The case's earlier files that it no longer has.
+        let now: std::collections::BTreeSet<&str> = manifest
+            .shards
+            .iter()
+            .map(|s| s.path.as_str())
+            .chain(manifest.files.iter().map(|f| f.path.as_str()))
+            .collect();
+        let removals: Vec<String> = old
+            .shards
+            .iter()
+            .filter(|s| s.case_id == id)
+            .map(|s| s.path.clone())
+            .chain(
+                old.files
+                    .iter()
+                    .filter(|f| f.case_id == id)
+                    .map(|f| f.path.clone()),
+            )
+            .filter(|p| !now.contains(p.as_str()))
+            .collect();
+        staging.commit(dataset, removals, &manifest)?;
+        report.times.export_s += t.elapsed().as_secs_f64();
+        Ok(report)
+    }
+}
+
+/// Name of the lock file that serializes manifest updates (`docs/shards.md` §Concurrency).
+pub const MANIFEST_LOCK: &str = ".manifest.lock";
+
+/// Takes the dataset's exclusive lock (released when the file is dropped), after creating
+/// the dataset folder, then completes what a killed build left ([`super::commit::recover`]).
+fn lock_dataset(dataset: &Path) -> Result<std::fs::File> {
+    std::fs::create_dir_all(dataset).at(dataset)?;
+    let lock_path = dataset.join(MANIFEST_LOCK);
+    let lock = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&lock_path)
+        .at(&lock_path)?;
+    lock.lock().at(&lock_path)?;
+    super::commit::recover(dataset)?;
+    Ok(lock)
+}
+
+/// Completes, under the lock, what a killed build left in `dataset`: commits whose journal
+/// was written, and staging folders of dead processes ([`super::commit::recover`]).
+pub fn complete_interrupted(dataset: &Path) -> Result<()> {
+    lock_dataset(dataset).map(drop)
+}
+
+/// The manifest to update: an empty one when there is none; a damaged one is refused, or
+/// rebuilt from the case records with `repair` ([`repair_manifest`]). A dataset built with
+/// another token registry is refused.
+fn read_manifest_for_update(dataset: &Path, repair: bool) -> Result<Manifest> {
+    let manifest_path = dataset.join("manifest.json");
+    let manifest = match Manifest::read(dataset) {
+        Ok(m) => m,
+        Err(Error::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => {
+            Manifest::empty()
+        }
+        Err(_) if repair => rebuild_manifest(dataset)?.0,
+        Err(e) => {
+            let hint = format!(
+                "the manifest is damaged; `arthrocut repair {}` rebuilds it from the case \
+                 records (or rebuild with --force)",
+                dataset.display()
+            );
+            return Err(match e {
+                Error::AtLine {
+                    path,
+                    line,
+                    message,
+                } => Error::at_line(path, line, format!("{message}: {hint}")),
+                other => Error::invalid(&manifest_path, format!("{other}: {hint}")),
+            });
+        }
+    };
+    let mut manifest = manifest;
+    let fresh = Manifest::empty();
+    if manifest.registry_hash != fresh.registry_hash {
+        return Err(Error::invalid(
+            &manifest_path,
+            format!(
+                "the dataset was built with token registry {}, this arthrocut has {}: build into a new dataset",
+                manifest.registry_hash, fresh.registry_hash
+            ),
+        ));
+    }
+    manifest.schema_versions = fresh.schema_versions;
+    manifest.tool_version = fresh.tool_version;
+    Ok(manifest)
+}
+
+/// Runs `edit` on `DATASET/manifest.json` (an empty manifest when there is none) and writes
+/// the result atomically, holding an exclusive lock on `DATASET/.manifest.lock` throughout,
+/// so builds in other threads or processes never lose each other's entries. A dataset built
+/// with another token registry is refused; an error from `edit` leaves the manifest as it was.
+pub fn with_manifest_locked(
+    dataset: &Path,
+    edit: impl FnOnce(&mut Manifest) -> Result<()>,
+) -> Result<()> {
+    let _lock = lock_dataset(dataset)?;
+    let mut manifest = read_manifest_for_update(dataset, false)?;
+    edit(&mut manifest)?;
+    write_atomic(
+        &dataset.join("manifest.json"),
+        &super::commit::manifest_bytes(&manifest)?,
+    )
+}
+
+/// What [`repair_manifest`] found.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct RepairReport {
+    /// Cases whose record and files are intact, now in the manifest.
+    pub cases: Vec<String>,
+    /// Cases left out, with why (their record or one of their files is missing or changed,
+    /// or they were built with other settings); rebuild them.
+    pub dropped: Vec<(String, String)>,
+    /// Where the damaged manifest was kept, if there was one.
+    pub kept_damaged: Option<String>,
+}
+
+/// Rebuilds the manifest from the case records (`cases/<id>.json`, each holding its
+/// manifest entry): a case is listed only when every file its record names is there with
+/// its size and BLAKE3. Settings come from the first intact case (by id); a case built with
+/// other settings is left out. The statistics are merged from the records.
+fn rebuild_manifest(dataset: &Path) -> Result<(Manifest, RepairReport)> {
+    let mut m = Manifest::empty();
+    let mut report = RepairReport::default();
+    let dir = dataset.join("cases");
+    let mut records: Vec<PathBuf> = match std::fs::read_dir(&dir) {
+        Ok(entries) => entries
+            .flatten()
+            .filter(|e| e.file_type().is_ok_and(|t| t.is_file()))
+            .map(|e| e.path())
+            .filter(|p| {
+                let n = p.file_name().unwrap_or_default().to_string_lossy();
+                n.ends_with(".json") && !n.ends_with(".series.json") && !n.starts_with('.')
+            })
+            .collect(),
+        Err(_) => Vec::new(),
+    };
+    records.sort();
+    let intact = |e: &str, rel: &str, bytes: u64, hash: &str| -> std::result::Result<(), String> {
+        let p = dataset.join(rel);
+        let data = std::fs::read(&p).map_err(|err| format!("{rel}: {err}"))?;
+        if data.len() as u64 != bytes || blake3::hash(&data).to_hex().as_str() != hash {
+            return Err(format!("{rel} differs from what case {e}'s record lists"));
+        }
         Ok(())
-    })
+    };
+    for p in records {
+        let stem = p
+            .file_stem()
+            .unwrap_or_default()
+            .to_string_lossy()
+            .into_owned();
+        let rel = format!("cases/{stem}.json");
+        let entry = std::fs::read_to_string(&p)
+            .map_err(|e| e.to_string())
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).map_err(|e| e.to_string()))
+            .and_then(|v| {
+                serde_json::from_value::<RecordedEntry>(
+                    v.get("manifest_entry").cloned().unwrap_or_default(),
+                )
+                .map_err(|e| format!("no manifest entry ({e})"))
+            });
+        let entry = match entry {
+            Ok(e) => e,
+            Err(why) => {
+                report.dropped.push((stem, why));
+                continue;
+            }
+        };
+        let check = entry
+            .shards
+            .iter()
+            .map(|s| (s.path.as_str(), s.bytes, s.blake3.as_str()))
+            .chain(
+                entry
+                    .files
+                    .iter()
+                    .map(|f| (f.path.as_str(), f.bytes, f.blake3.as_str())),
+            )
+            .try_for_each(|(r, b, h)| intact(&stem, r, b, h));
+        if let Err(why) = check {
+            report.dropped.push((stem, why));
+            continue;
+        }
+        match &m.settings {
+            Some(s) if s != &entry.settings => {
+                report
+                    .dropped
+                    .push((stem, "built with other settings than the first case".into()));
+                continue;
+            }
+            _ => m.settings = Some(entry.settings.clone()),
+        }
+        m.cases.insert(stem.clone(), rel);
+        if let Some(h) = &entry.inputs {
+            m.inputs.insert(stem.clone(), h.clone());
+        }
+        *m.split_sizes.entry(entry.case.split.clone()).or_insert(0) += 1;
+        m.case_info.insert(stem.clone(), entry.case);
+        m.shards.extend(entry.shards);
+        m.files.extend(entry.files);
+        m.exclusions.extend(entry.exclusions);
+        report.cases.push(stem);
+    }
+    for rel in ["template.toml", "dataset_info.json"] {
+        if dataset.join(rel).is_file() {
+            m.files.push(FileEntry::of(dataset, rel, "")?);
+        }
+    }
+    m.shards
+        .sort_by(|a, b| (&a.family, &a.case_id).cmp(&(&b.family, &b.case_id)));
+    m.files.sort_by(|a, b| a.path.cmp(&b.path));
+    m.stats = dataset_stats(dataset, &m, &BTreeMap::new())?;
+    Ok((m, report))
+}
+
+/// `arthrocut repair`: rebuilds `DATASET/manifest.json` from the case records under the
+/// lock, keeping a damaged manifest beside it as `manifest.json.damaged`.
+pub fn repair_manifest(dataset: &Path) -> Result<RepairReport> {
+    let _lock = lock_dataset(dataset)?;
+    let (m, mut report) = rebuild_manifest(dataset)?;
+    let path = dataset.join("manifest.json");
+    if path.is_file() && Manifest::read(dataset).is_err() {
+        let kept = dataset.join("manifest.json.damaged");
+        std::fs::rename(&path, &kept).at(&kept)?;
+        report.kept_damaged = Some("manifest.json.damaged".into());
+    }
+    write_atomic(&path, &super::commit::manifest_bytes(&m)?)?;
+    Ok(report)
 }
 
 /// Merges the dataset-wide statistics of every case in `DATASET/manifest.json` into it,
 /// under the manifest lock: what a batch built with `merge_stats: false` runs once at its end.
 pub fn merge_dataset_stats(dataset: &Path) -> Result<()> {
     with_manifest_locked(dataset, |manifest| {
-        manifest.stats = dataset_stats(dataset, manifest)?;
+        manifest.stats = dataset_stats(dataset, manifest, &BTreeMap::new())?;
         Ok(())
     })
 }
 
-/// Merges the per-case sketches (`cases/<id>.json` `stats`) of every case in the manifest.
+/// Merges the per-case sketches (`cases/<id>.json` `stats`) of every case in the manifest;
+/// `records` gives another path for some cases' records (a staged one).
 fn dataset_stats(
     dataset: &Path,
     manifest: &Manifest,
+    records: &BTreeMap<String, PathBuf>,
 ) -> Result<BTreeMap<String, BTreeMap<String, super::stats::FieldStats>>> {
     #[derive(Deserialize)]
     struct Record {
@@ -896,9 +1212,12 @@ fn dataset_stats(
     }
     let records: Vec<super::stats::CaseSketches> = manifest
         .cases
-        .values()
-        .map(|rel| {
-            let p = dataset.join(rel);
+        .iter()
+        .map(|(id, rel)| {
+            let p = records
+                .get(id)
+                .cloned()
+                .unwrap_or_else(|| dataset.join(rel));
             let text = std::fs::read_to_string(&p).at(&p)?;
             let r: Record = serde_json::from_str(&text)
                 .map_err(|e| Error::at_line(&p, e.line() as u64, e.to_string()))?;

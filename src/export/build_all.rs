@@ -6,7 +6,8 @@
 //! and write into one shared dataset. Within a process, [`build_all`] runs `jobs` cases at
 //! once on a rayon pool of `jobs` threads (each case's own parallel work runs in the same
 //! pool); the manifest's read-modify-write is serialized across threads and processes by
-//! the lock in [`super::build::with_manifest_locked`].
+//! the lock in [`super::build::with_manifest_locked`]. Each case is staged and committed as
+//! one transaction ([`super::commit`]).
 //!
 //! A case is skipped when it is up to date ([`build_or_skip`]): the manifest records the
 //! [`input_hash`] of the inputs its outputs were built from, and every shard listed for the
@@ -23,9 +24,7 @@ use std::time::Instant;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use super::build::{
-    BuildOptions, BuildReport, Manifest, StageTimes, build_case_with, with_manifest_locked,
-};
+use super::build::{BuildOptions, BuildReport, CommitOptions, Manifest, StageTimes, stage_case};
 use crate::error::{Error, IoContext, Result};
 use crate::ingest::case::CaseManifest;
 
@@ -162,32 +161,15 @@ pub fn options_fingerprint(options: &BuildOptions) -> String {
     )
 }
 
-/// BLAKE3 (hex) over the case folder's files — relative path, size and content, sorted by
-/// path, `ground_truth/` left out (it is not an input), and so is `dataset` when it lies
-/// inside the case folder (outputs are not inputs) — then the token registry hash and
-/// [`options_fingerprint`]. Files are hashed in parallel.
+/// BLAKE3 (hex) over the case's input files ([`crate::ingest::case::input_files`]: only
+/// what the contract names, only regular files, none through a link out of the case unless
+/// allowed) — relative path, size and content, sorted by path — then the token registry hash
+/// and [`options_fingerprint`]. Files are hashed in parallel. `dataset` is not an input even
+/// inside the case folder.
 pub fn input_hash(case_dir: &Path, options: &BuildOptions, dataset: &Path) -> Result<String> {
-    let outputs = std::path::absolute(dataset).ok();
-    let mut files = Vec::new();
-    let mut dirs = vec![case_dir.to_path_buf()];
-    while let Some(d) = dirs.pop() {
-        for e in std::fs::read_dir(&d).at(&d)? {
-            let p = e.at(&d)?.path();
-            let rel = p
-                .strip_prefix(case_dir)
-                .unwrap_or(&p)
-                .to_string_lossy()
-                .replace('\\', "/");
-            if p.is_dir() {
-                let is_outputs = outputs.is_some() && std::path::absolute(&p).ok() == outputs;
-                if rel != "ground_truth" && !is_outputs {
-                    dirs.push(p);
-                }
-            } else {
-                files.push((rel, p));
-            }
-        }
-    }
+    let _ = dataset;
+    let manifest = CaseManifest::read(case_dir)?;
+    let mut files = crate::ingest::case::input_files(case_dir, &manifest)?;
     files.sort();
     let digests: Vec<(u64, blake3::Hash)> = files
         .par_iter()
@@ -270,13 +252,13 @@ pub enum CaseBuild {
         /// Case id.
         case_id: String,
     },
-    /// Built; the report of [`build_case_with`].
+    /// Built; the report of its commit.
     Built(Box<BuildReport>),
 }
 
 /// Builds case `case_dir` into `dataset` unless it is up to date there (same
-/// [`input_hash`], [`outputs_complete`]) or `force`; records the input hash once the build
-/// is complete. `stage` is told what runs next (`hashing inputs`, `building`).
+/// [`input_hash`], [`outputs_complete`]) or `force`; records the input hash with the
+/// case's commit. `force` also replaces a case of the same id from another folder. `stage` is told what runs next (`hashing inputs`, `building`).
 pub fn build_or_skip(
     case_dir: &Path,
     dataset: &Path,
@@ -289,14 +271,40 @@ pub fn build_or_skip(
     // Inputs are hashed before building only when the dataset already holds complete
     // outputs of this case from some inputs (the skip check); a new or forced case is hashed
     // beside its build.
+    let manifest = Manifest::read(dataset).ok();
+    // Another folder with this case id is another case, never "up to date".
+    if let Some(have) = manifest.as_ref().and_then(|m| m.case_info.get(&id))
+        && !force
+        && !have.source.is_empty()
+        && have.source != super::build::source_id(case_dir, &options.splits)
+    {
+        return Err(Error::invalid(
+            dataset.join("manifest.json"),
+            format!(
+                "case id {id} is already in this dataset, built from another case folder: \
+                 give {} its own case_id in case.toml, or pass --force to replace the other case",
+                case_dir.display()
+            ),
+        ));
+    }
     let recorded = (!force)
-        .then(|| Manifest::read(dataset).ok())
+        .then_some(manifest)
         .flatten()
         .and_then(|m| {
             let h = m.inputs.get(&id).cloned()?;
             outputs_complete(dataset, &m, &id).then_some(h)
         });
-    let (hash, report, inputs_s) = match recorded {
+    let commit = |hash: String, staged: super::build::StagedCase| {
+        staged.commit(
+            dataset,
+            options,
+            &CommitOptions {
+                inputs: Some(hash),
+                replace_other_source: force,
+            },
+        )
+    };
+    let (report, inputs_s) = match recorded {
         Some(recorded) => {
             stage("hashing inputs");
             let hash = input_hash(case_dir, options, dataset)?;
@@ -308,30 +316,21 @@ pub fn build_or_skip(
             }
             let inputs_s = t.elapsed().as_secs_f64();
             stage("building");
-            (hash, build_case_with(case_dir, dataset, options)?, inputs_s)
+            (
+                commit(hash, stage_case(case_dir, dataset, options)?)?,
+                inputs_s,
+            )
         }
         None => {
             stage("building");
-            let (hash, report) = rayon::join(
+            let (hash, staged) = rayon::join(
                 || input_hash(case_dir, options, dataset),
-                || build_case_with(case_dir, dataset, options),
+                || stage_case(case_dir, dataset, options),
             );
-            let report = report?;
-            (hash?, report, 0.0)
+            let staged = staged?;
+            (commit(hash?, staged)?, 0.0)
         }
     };
-    // Recorded only if the manifest still lists what this build wrote (a concurrent build of
-    // the same case may have replaced it).
-    with_manifest_locked(dataset, |m| {
-        let mut listed: Vec<_> = m.shards.iter().filter(|s| s.case_id == id).collect();
-        let mut written: Vec<_> = report.shards.iter().collect();
-        listed.sort_by(|a, b| a.path.cmp(&b.path));
-        written.sort_by(|a, b| a.path.cmp(&b.path));
-        if listed == written {
-            m.inputs.insert(id.clone(), hash);
-        }
-        Ok(())
-    })?;
     Ok((CaseBuild::Built(Box::new(report)), inputs_s))
 }
 
@@ -406,6 +405,12 @@ pub fn build_all(
     }
     let wall = Instant::now();
     let cpu0 = process_cpu_seconds();
+    // What a killed run left: its temporary files and staging folders (also when every
+    // case turns out up to date).
+    if dataset.exists() {
+        super::build::sweep_temporaries(dataset)?;
+        super::build::complete_interrupted(dataset)?;
+    }
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(options.jobs)
         .thread_name(|i| format!("build-all-{i}"))
@@ -616,6 +621,7 @@ mod tests {
 
     #[test]
     fn manifest_updates_from_many_threads_are_never_lost() {
+        use crate::export::build::with_manifest_locked;
         let dir = tempfile::tempdir().unwrap();
         std::thread::scope(|scope| {
             for t in 0..8 {

@@ -4,6 +4,7 @@
 
 pub mod build;
 pub mod build_all;
+pub mod commit;
 pub mod curation;
 pub mod nifti_write;
 pub mod parquet;

@@ -637,16 +637,9 @@ pub fn write_sample_images(
             wanted.entry(image_rel_path(case_id, p, im)).or_insert(im);
         }
     }
+    // Into a fresh staging folder: the commit removes the case's earlier images.
     let dir = dataset.join("images").join(case_id);
     std::fs::create_dir_all(&dir).at(&dir)?;
-    // Images of an earlier build with other options are no longer named by any sample.
-    for e in std::fs::read_dir(&dir).at(&dir)?.flatten() {
-        let rel = format!("images/{case_id}/{}", e.file_name().to_string_lossy());
-        let name = e.file_name();
-        if !name.to_string_lossy().starts_with('.') && !wanted.contains_key(&rel) {
-            std::fs::remove_file(e.path()).at(e.path())?;
-        }
-    }
     use rayon::prelude::*;
     wanted
         .par_iter()

@@ -43,6 +43,83 @@ pub struct SplitConfig {
     /// Case id or subject key → split.
     #[serde(default)]
     pub overrides: BTreeMap<String, String>,
+    /// The secret of the subject pseudonyms (not part of the split file: `--subject-key`).
+    #[serde(skip)]
+    pub subject_key: SubjectKey,
+}
+
+/// Environment variable read for the subject-pseudonym secret when no `--subject-key` file
+/// is given.
+pub const SUBJECT_KEY_ENV_VAR: &str = "ARTHROCUT_SUBJECT_KEY";
+
+/// What keys the subject pseudonyms (`subject_hash`) and case sources.
+///
+/// The split key is public (its default is in this file), so a hash under it can be
+/// recomputed, and a short subject id (a 7-digit hospital number) recovered by trying every
+/// value. A case that names a `subject` therefore needs a secret, or the explicit
+/// `--public-subject-hash` opt-in that says the pseudonyms are reversible.
+#[derive(Clone, Default, PartialEq, Eq)]
+pub enum SubjectKey {
+    /// No key given: cases that name a `subject` are refused.
+    #[default]
+    Missing,
+    /// The public split key, knowingly (`--public-subject-hash`).
+    Public,
+    /// 32 bytes derived from a secret of at least 32 bytes.
+    Secret([u8; 32]),
+}
+
+impl std::fmt::Debug for SubjectKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            SubjectKey::Missing => "SubjectKey::Missing",
+            SubjectKey::Public => "SubjectKey::Public",
+            SubjectKey::Secret(_) => "SubjectKey::Secret(<secret>)",
+        })
+    }
+}
+
+impl SubjectKey {
+    /// The key from `file` (its whole content), else from [`SUBJECT_KEY_ENV_VAR`], else
+    /// [`SubjectKey::Public`] when `public` (the opt-in), else [`SubjectKey::Missing`].
+    pub fn resolve(file: Option<&Path>, public: bool) -> Result<SubjectKey> {
+        let secret = match file {
+            Some(p) => Some((
+                std::fs::read(p).map_err(|e| crate::error::Error::io(p, e))?,
+                p.display().to_string(),
+            )),
+            None => std::env::var_os(SUBJECT_KEY_ENV_VAR)
+                .map(|v| (v.into_encoded_bytes(), SUBJECT_KEY_ENV_VAR.to_string())),
+        };
+        match secret {
+            Some((bytes, from)) => {
+                if bytes.len() < 32 {
+                    return Err(crate::error::Error::Config(format!(
+                        "{from}: a subject key needs at least 32 secret bytes, got {} (e.g. `head -c 32 /dev/urandom > subject.key`)",
+                        bytes.len()
+                    )));
+                }
+                Ok(SubjectKey::Secret(blake3::derive_key(
+                    "arthrocut 2026 subject key",
+                    &bytes,
+                )))
+            }
+            None if public => Ok(SubjectKey::Public),
+            None => Ok(SubjectKey::Missing),
+        }
+    }
+
+    /// What the manifest records: `public` or `secret <fingerprint>` (a hash of the derived
+    /// key, from which the key cannot be recovered), so every case of a dataset uses one key.
+    pub fn label(&self) -> String {
+        match self {
+            SubjectKey::Missing | SubjectKey::Public => "public".into(),
+            SubjectKey::Secret(k) => format!(
+                "secret {}",
+                &blake3::keyed_hash(k, b"fingerprint").to_hex()[..16]
+            ),
+        }
+    }
 }
 
 fn default_key() -> String {
@@ -63,6 +140,7 @@ impl Default for SplitConfig {
             val: default_val(),
             test: default_val(),
             overrides: BTreeMap::new(),
+            subject_key: SubjectKey::Missing,
         }
     }
 }
@@ -114,12 +192,31 @@ impl SplitConfig {
         blake3::hash(text.as_bytes()).to_hex()[..16].to_string()
     }
 
-    /// The keyed hash of a subject key: pseudonymous (nothing of the key can be read back
-    /// without the split key), written to the manifest so `validate` can prove that no
-    /// subject is in two splits.
+    /// A 16-hex keyed hash of `bytes` under `context` and the subject secret, or the split
+    /// key when there is no secret.
+    pub fn keyed(&self, context: &str, bytes: &[u8]) -> String {
+        let key = match &self.subject_key {
+            SubjectKey::Secret(k) => blake3::derive_key(context, k),
+            _ => blake3::derive_key(context, self.key.as_bytes()),
+        };
+        blake3::keyed_hash(&key, bytes).to_hex()[..16].to_string()
+    }
+
+    /// The keyed hash of a subject key, written to the manifest so `validate` can prove
+    /// that no subject is in two splits: pseudonymous under a secret [`SubjectKey`].
     pub fn subject_hash(&self, subject: &str) -> String {
-        let key = blake3::derive_key("arthrocut 2026 split subject", self.key.as_bytes());
-        blake3::keyed_hash(&key, subject.as_bytes()).to_hex()[..16].to_string()
+        self.keyed("arthrocut 2026 split subject", subject.as_bytes())
+    }
+
+    /// Refuses a case that names a subject (`declared`) when no secret keys the pseudonyms
+    /// and the public key was not chosen.
+    pub fn check_subject_key(&self, declared: Option<&str>) -> std::result::Result<(), String> {
+        if declared.is_some() && self.subject_key == SubjectKey::Missing {
+            return Err(format!(
+                "the case names a subject, and its pseudonym would be a hash under the public                  split key, which anyone can reverse for a short id by trying every value:                  pass --subject-key FILE (≥ 32 secret bytes) or set {SUBJECT_KEY_ENV_VAR}, or                  accept reversible pseudonyms with --public-subject-hash"
+            ));
+        }
+        Ok(())
     }
 
     /// The split of a case.

@@ -54,19 +54,7 @@ pub fn write_trainer_exports(
         messages: rel("messages", "jsonl"),
         llamafactory: rel("llamafactory", "parquet"),
     };
-    // Every other split's copy of this case is stale (the split file changed).
-    for other in super::splits::SPLITS.iter().filter(|s| **s != split) {
-        for (fmt, ext) in [
-            ("qwen_vl", "json"),
-            ("messages", "jsonl"),
-            ("llamafactory", "parquet"),
-        ] {
-            let stale = dataset.join(format!("exports/{fmt}/{other}/{id}.{ext}"));
-            if stale.exists() {
-                std::fs::remove_file(&stale).map_err(|e| Error::io(&stale, e))?;
-            }
-        }
-    }
+    // Written into a staging folder: the commit removes the case's copies in other splits.
     for f in [&files.qwen_vl, &files.messages, &files.llamafactory] {
         let d = dataset.join(f);
         let d = d.parent().expect("a folder");

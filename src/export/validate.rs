@@ -58,8 +58,24 @@ fn column<'a, T: 'static>(b: &'a RecordBatch, name: &str) -> Option<&'a T> {
     b.column_by_name(name)?.as_any().downcast_ref::<T>()
 }
 
-/// Checks the dataset at `dataset`.
+/// Checks the dataset at `dataset`, after completing what a killed build left there (a
+/// commit whose journal was written, statistics a killed `build-all` had not merged), as the
+/// next build would: a dataset is judged in the state its writers guarantee.
 pub fn validate_dataset(dataset: &Path) -> Result<ValidateReport> {
+    let journals = std::fs::read_dir(dataset.join(super::commit::STAGING_DIR))
+        .into_iter()
+        .flatten()
+        .flatten()
+        .any(|e| e.path().join(super::commit::JOURNAL).is_file());
+    if journals {
+        super::build::complete_interrupted(dataset)?;
+    }
+    if let Ok(m) = Manifest::read(dataset)
+        && !m.cases.is_empty()
+        && m.stats.is_empty()
+    {
+        super::build::merge_dataset_stats(dataset)?;
+    }
     let manifest = Manifest::read(dataset)?;
     let mut r = ValidateReport::default();
     let mut bad = |path: &str, message: String| {

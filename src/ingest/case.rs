@@ -87,6 +87,10 @@ pub struct FileMap {
     pub rgbd: Option<String>,
     /// Console event log (JSON lines).
     pub console: String,
+    /// Follow symbolic links that lead out of the case folder (default false: refused, since
+    /// the contract says inputs stay inside the case). Recorded in the case record.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub allow_outside_links: bool,
 }
 
 /// NDI tool name for each role.
@@ -428,6 +432,93 @@ impl FileMap {
         );
         v
     }
+}
+
+/// Every input file the case's contract names, as `(relative path, path)` sorted by the
+/// relative path: `case.toml` and each `[files]` entry, and for a folder entry every file
+/// below it. Only what the contract names is an input: nothing else in the case folder is
+/// read or hashed.
+///
+/// Each must be a regular file (or folder) inside the case folder: a path through a
+/// symbolic link that leads outside it is refused unless `files.allow_outside_links`, a
+/// link loop is refused, and FIFOs, devices and sockets are always refused (reading one can
+/// block forever or never end).
+pub fn input_files(case_dir: &Path, manifest: &CaseManifest) -> Result<Vec<(String, PathBuf)>> {
+    let toml = case_dir.join("case.toml");
+    let root = std::fs::canonicalize(case_dir).at(case_dir)?;
+    let allow = manifest.files.allow_outside_links;
+    let inside = |p: &Path, key: &str| -> Result<PathBuf> {
+        let real = std::fs::canonicalize(p).at(p)?;
+        if !allow && !real.starts_with(&root) {
+            return Err(Error::invalid(
+                &toml,
+                format!(
+                    "files.{key}: {} leads out of the case folder (to {}) through a symbolic \
+                     link; inputs stay inside the case (or set files.allow_outside_links = true)",
+                    p.display(),
+                    real.display()
+                ),
+            ));
+        }
+        Ok(real)
+    };
+    let not_regular = |p: &Path, t: std::fs::FileType, key: &str| -> Error {
+        let what = if t.is_symlink() {
+            "a symbolic link"
+        } else {
+            "a FIFO, device or socket"
+        };
+        Error::invalid(
+            &toml,
+            format!("files.{key}: {} is {what}, not a regular file", p.display()),
+        )
+    };
+    let mut out = vec![("case.toml".to_string(), toml.clone())];
+    for (key, rel) in manifest.files.entries() {
+        let p = case_dir.join(rel);
+        // The entry itself: any link on its way is resolved and checked.
+        let real = inside(&p, key)?;
+        let meta = std::fs::metadata(&real).at(&p)?;
+        if meta.is_file() {
+            out.push((rel.trim_start_matches("./").to_string(), p));
+            continue;
+        }
+        if !meta.is_dir() {
+            return Err(not_regular(&p, meta.file_type(), key));
+        }
+        // A folder: every file below it; links inside are checked one by one, and a folder
+        // reached twice (a loop) is refused.
+        let mut seen = std::collections::BTreeSet::from([real]);
+        let mut dirs = vec![(p.clone(), rel.trim_end_matches('/').trim_start_matches("./").to_string())];
+        while let Some((d, drel)) = dirs.pop() {
+            for e in std::fs::read_dir(&d).at(&d)? {
+                let e = e.at(&d)?;
+                let path = e.path();
+                let erel = format!("{drel}/{}", e.file_name().to_string_lossy());
+                let mut t = e.file_type().at(&path)?;
+                if t.is_symlink() {
+                    let real = inside(&path, key)?;
+                    t = std::fs::metadata(&real).at(&path)?.file_type();
+                    if t.is_dir() && !seen.insert(real) {
+                        return Err(Error::invalid(
+                            &toml,
+                            format!("files.{key}: {} links back into a folder above it (a loop)", path.display()),
+                        ));
+                    }
+                }
+                if t.is_dir() {
+                    dirs.push((path, erel));
+                } else if t.is_file() {
+                    out.push((erel, path));
+                } else {
+                    return Err(not_regular(&path, t, key));
+                }
+            }
+        }
+    }
+    out.sort();
+    out.dedup_by(|a, b| a.0 == b.0);
+    Ok(out)
 }
 
 /// A file-map path must be relative, non-empty and stay inside the case folder.

@@ -33,13 +33,15 @@ impl Case {
         let manifest = CaseManifest::read(dir)?;
         for (key, rel) in manifest.files.entries() {
             let p = dir.join(rel);
-            if !p.exists() {
+            if std::fs::symlink_metadata(&p).is_err() {
                 return Err(Error::invalid(
                     dir.join("case.toml"),
                     format!("files.{key} = {rel:?}: {} does not exist", p.display()),
                 ));
             }
         }
+        // Containment and file types, before any reader opens a file.
+        crate::ingest::case::input_files(dir, &manifest)?;
         Ok(Case {
             dir: dir.to_path_buf(),
             manifest,

@@ -666,6 +666,7 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
             robot_mcap: Some(layout::ROBOT_MCAP.into()),
             rgbd: images.then(|| layout::RGBD.into()),
             console: layout::CONSOLE.into(),
+            allow_outside_links: false,
         },
         tools: ToolRoles {
             end_effector: tool_name(scenario::ToolRole::EndEffector),

@@ -40,6 +40,58 @@ pub fn arthrocut(args: &[&str]) -> Run {
     }
 }
 
+/// Runs the `arthrocut` binary with `args` and the environment variables `env` set.
+pub fn arthrocut_env(args: &[&str], env: &[(&str, &str)]) -> Run {
+    let out = Command::new(env!("CARGO_BIN_EXE_arthrocut"))
+        .args(args)
+        .envs(env.iter().copied())
+        .output()
+        .expect("binary runs");
+    Run {
+        ok: out.status.success(),
+        stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
+        stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
+    }
+}
+
+/// Every file below `root` (symbolic links not followed) with its bytes, by relative path;
+/// the lock file and empty folders are left out.
+pub fn snapshot(root: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    fn walk(root: &Path, dir: &Path, out: &mut std::collections::BTreeMap<String, Vec<u8>>) {
+        for e in std::fs::read_dir(dir).unwrap() {
+            let e = e.unwrap();
+            let t = e.file_type().unwrap();
+            let rel = e
+                .path()
+                .strip_prefix(root)
+                .unwrap()
+                .to_string_lossy()
+                .into_owned();
+            if t.is_dir() {
+                walk(root, &e.path(), out);
+            } else if rel != ".manifest.lock" {
+                out.insert(rel, std::fs::read(e.path()).unwrap_or_default());
+            }
+        }
+    }
+    let mut m = std::collections::BTreeMap::new();
+    walk(root, root, &mut m);
+    m
+}
+
+/// A copy of the fixture at `to` with case id `id` (and `subject` when given).
+pub fn fixture_copy(to: &Path, id: &str, subject: Option<&str>) -> PathBuf {
+    copy_dir(&fixture(), to);
+    let toml = to.join("case.toml");
+    let text = std::fs::read_to_string(&toml).unwrap();
+    let mut text = text.replace("case_id = \"AC-B3B6369F\"", &format!("case_id = \"{id}\""));
+    if let Some(s) = subject {
+        text = text.replacen("knee_side", &format!("subject = \"{s}\"\nknee_side"), 1);
+    }
+    std::fs::write(&toml, text).unwrap();
+    to.to_path_buf()
+}
+
 /// A temporary folder removed at the end of the test.
 pub fn tempdir() -> tempfile::TempDir {
     tempfile::Builder::new()
