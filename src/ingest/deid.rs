@@ -1,20 +1,45 @@
 //! De-identification of DICOM files by the DICOM PS3.15 Annex E Basic Application Level
 //! Confidentiality Profile: what `arthrocut deid IN_DIR OUT_DIR` runs.
 //!
-//! Every data set, and every item of every sequence in it, goes through the same rules:
+//! Every data set, and every item of every kept sequence in it (at any depth), goes through
+//! the same rules:
 //!
 //! 1. private attributes (odd group) and group lengths are removed, and so are overlay
-//!    (60xx) and curve (50xx) groups, whose bitmaps can carry burned-in text;
+//!    (60xx) and curve (50xx) groups, whose bitmaps can carry burned-in text; attributes of
+//!    unknown VR (UN) are removed;
 //! 2. an attribute listed in [`BASIC_PROFILE`] (the rows of PS3.15 Table E.1-1) gets its
 //!    [`Action`]: D dummy value, Z zero length, X removed, U UIDs replaced. Where the
 //!    standard allows several actions the table keeps the strictest that leaves a CT or MR
-//!    file valid: X for optional (Type 3) attributes, Z for Type 2 ones;
+//!    file valid: X for optional (Type 3) attributes, Z for Type 2 ones. A D sequence (e.g.
+//!    PersonIdentificationCodeSequence, whose code items name a person) keeps its items
+//!    with a dummy for every value in them; a U sequence keeps its items, cleaned by these
+//!    rules. Three attributes outside the table that describe the equipment and the body
+//!    part are never copied verbatim ([`equipment_rule`]): Manufacturer is written only as
+//!    one of [`KNOWN_MANUFACTURERS`], BodyPartExamined only as one of [`KNOWN_BODY_PARTS`],
+//!    ManufacturerModelName is emptied, and any other value of them is emptied;
 //! 3. any other UID is replaced too, unless it names a class ([`CLASS_UID_ATTRIBUTES`]) or
 //!    lies under the standard's root `1.2.840.10008.`;
-//! 4. any other free-text, name, date or time attribute (VR AE, AS, DA, DT, LO, LT, PN, SH,
+//! 4. any other Code String (CS) attribute is emptied unless it is one of
+//!    [`TECHNICAL_CS_ATTRIBUTES`] (Modality, ImageType, PhotometricInterpretation,
+//!    PatientPosition, Laterality, …) and every value is a well-formed CS value: a CS value
+//!    can hold a name as easily as a defined term;
+//! 5. any other free-text, name, date or time attribute (VR AE, AS, DA, DT, LO, LT, PN, SH,
 //!    ST, TM, UC, UR, UT) is emptied unless it is a technical attribute of
-//!    [`SAFE_TEXT_ATTRIBUTES`]: every free-text field may hold PHI. Attributes of unknown
-//!    VR (UN) are removed.
+//!    [`SAFE_TEXT_ATTRIBUTES`]: every free-text field may hold PHI;
+//! 6. the attributes of a code item ([`CODE_ITEM_ATTRIBUTES`]: CodeValue, CodingScheme…,
+//!    CodeMeaning, …) are kept only in a technical code item: an item of one of
+//!    [`TECHNICAL_CODE_SEQUENCES`] (anatomy, views, units, derivation, purpose of reference,
+//!    CT phantom, segmented property) whose scheme is one of [`STANDARD_CODING_SCHEMES`] and
+//!    whose code value and meaning are well formed. Everywhere else (codes of procedures,
+//!    protocols, reasons, places, languages, or any sequence not listed, and any local
+//!    coding scheme) they are emptied, since CodeValue (SH) and CodeMeaning (LO) are free
+//!    text. Code sequences that the table lists (InstitutionCodeSequence,
+//!    AdmittingDiagnosesCodeSequence, …) get their action first.
+//!
+//! What is kept as is: numbers (DS, IS, US, FL, …), pixel data and other binary values, the
+//! technical CS and text attributes above, and the CodeMeaning of a technical code item
+//! (the meaning of a standard code; a site could still type a name there, which the syntax
+//! checks cannot see).
 //!
 //! A replaced UID is `2.25.` followed by the decimal value of the first 16 bytes of a
 //! BLAKE3 keyed hash of the original ([`remap_uid`]): the same UID maps to the same
@@ -23,8 +48,10 @@
 //! meta group gets the new SOP Instance UID, arthrocut's implementation class and no
 //! application entity titles; the preamble is written as zeros.
 //!
-//! Files with BurnedInAnnotation (0028,0301) = YES are refused: their pixels may show the
-//! patient's identity, which no header rule removes.
+//! Files whose BurnedInAnnotation (0028,0301) is anything but exactly one value `NO`
+//! (`YES`, `yes`, `YES\NO`, an empty value, …; CS padding ignored) are refused: their
+//! pixels may show the patient's identity, which no header rule removes. A file without
+//! the attribute (Type 3 in most image IODs) is accepted.
 //!
 //! [`deid_folder`] applies [`deid_object`] to every DICOM file of a folder tree (found by
 //! the `DICM` magic, not by name), writes each as `<new SeriesInstanceUID>/<new SOP Instance UID>.dcm` (input folder
@@ -389,17 +416,10 @@ pub const BASIC_PROFILE: &[ProfileRow] = &[
     row(0xFFFC, 0xFFFC, "DataSetTrailingPadding", "X", X),
 ];
 
-/// Free-text attributes kept by rule 4: technical descriptions and the parts of coded
-/// concepts.
+/// Free-text attributes kept by rule 5: technical descriptions of the acquisition and the
+/// image. Coded concepts are kept only in technical code items (rule 6), and Manufacturer,
+/// ManufacturerModelName and BodyPartExamined follow rule 2 ([`equipment_rule`]).
 pub const SAFE_TEXT_ATTRIBUTES: &[Tag] = &[
-    tags::MANUFACTURER,
-    tags::CODE_VALUE,
-    tags::CODING_SCHEME_DESIGNATOR,
-    tags::CODING_SCHEME_VERSION,
-    tags::CODE_MEANING,
-    tags::LONG_CODE_VALUE,
-    tags::URN_CODE_VALUE,
-    tags::MANUFACTURER_MODEL_NAME,
     tags::SEQUENCE_NAME,
     tags::CONVOLUTION_KERNEL,
     tags::FILTER_TYPE,
@@ -410,6 +430,134 @@ pub const SAFE_TEXT_ATTRIBUTES: &[Tag] = &[
     tags::WINDOW_CENTER_WIDTH_EXPLANATION,
     tags::RESCALE_TYPE,
     tags::LUT_EXPLANATION,
+];
+
+/// Code String (CS) attributes kept by rule 4, when every value is a well-formed CS value
+/// (at most 16 of `A`–`Z`, `0`–`9`, space and `_`): flags and enumerated or defined terms
+/// describing the acquisition, the pixels and the de-identification. Any other CS attribute
+/// is emptied, since nothing stops a writer from putting a name or a note into a CS value.
+pub const TECHNICAL_CS_ATTRIBUTES: &[Tag] = &[
+    tags::SPECIFIC_CHARACTER_SET,
+    tags::IMAGE_TYPE,
+    tags::MODALITY,
+    tags::CONVERSION_TYPE,
+    tags::PRESENTATION_INTENT_TYPE,
+    tags::FRAME_TYPE,
+    tags::PIXEL_PRESENTATION,
+    tags::VOLUMETRIC_PROPERTIES,
+    tags::VOLUME_BASED_CALCULATION_TECHNIQUE,
+    tags::COMPLEX_IMAGE_COMPONENT,
+    tags::ACQUISITION_CONTRAST,
+    tags::SCANNING_SEQUENCE,
+    tags::SEQUENCE_VARIANT,
+    tags::SCAN_OPTIONS,
+    tags::MR_ACQUISITION_TYPE,
+    tags::ROTATION_DIRECTION,
+    tags::PATIENT_POSITION,
+    tags::CONTENT_QUALIFICATION,
+    tags::ACQUISITION_TYPE,
+    tags::EXPOSURE_MODULATION_TYPE,
+    tags::PATIENT_ORIENTATION,
+    tags::LATERALITY,
+    tags::IMAGE_LATERALITY,
+    tags::FRAME_LATERALITY,
+    tags::ANATOMICAL_ORIENTATION_TYPE,
+    tags::PHOTOMETRIC_INTERPRETATION,
+    tags::PIXEL_INTENSITY_RELATIONSHIP,
+    tags::VOILUT_FUNCTION,
+    tags::QUALITY_CONTROL_IMAGE,
+    tags::BURNED_IN_ANNOTATION,
+    tags::RECOGNIZABLE_VISUAL_FEATURES,
+    tags::LOSSY_IMAGE_COMPRESSION,
+    tags::LOSSY_IMAGE_COMPRESSION_METHOD,
+    tags::SPATIAL_LOCATIONS_PRESERVED,
+    tags::PIXEL_SPACING_CALIBRATION_TYPE,
+    tags::PRESENTATION_LUT_SHAPE,
+    tags::SEGMENTATION_TYPE,
+    tags::PATIENT_IDENTITY_REMOVED,
+    tags::LONGITUDINAL_TEMPORAL_INFORMATION_MODIFIED,
+];
+
+/// Sequences whose items are technical code items (rule 6): anatomy, views and
+/// orientations, units, derivation and reference purposes, CT phantoms and segmented
+/// properties. Codes that name people, places, organizations, languages, procedures,
+/// diagnoses or reasons are not among them: their items are cleaned like any other item.
+pub const TECHNICAL_CODE_SEQUENCES: &[Tag] = &[
+    tags::ANATOMIC_REGION_SEQUENCE,
+    tags::ANATOMIC_REGION_MODIFIER_SEQUENCE,
+    tags::PRIMARY_ANATOMIC_STRUCTURE_SEQUENCE,
+    tags::PRIMARY_ANATOMIC_STRUCTURE_MODIFIER_SEQUENCE,
+    tags::PURPOSE_OF_REFERENCE_CODE_SEQUENCE,
+    tags::DERIVATION_CODE_SEQUENCE,
+    tags::MEASUREMENT_UNITS_CODE_SEQUENCE,
+    tags::CTDI_PHANTOM_TYPE_CODE_SEQUENCE,
+    tags::VIEW_CODE_SEQUENCE,
+    tags::VIEW_MODIFIER_CODE_SEQUENCE,
+    tags::PATIENT_ORIENTATION_CODE_SEQUENCE,
+    tags::PATIENT_ORIENTATION_MODIFIER_CODE_SEQUENCE,
+    tags::PATIENT_GANTRY_RELATIONSHIP_CODE_SEQUENCE,
+    tags::SEGMENTED_PROPERTY_CATEGORY_CODE_SEQUENCE,
+    tags::SEGMENTED_PROPERTY_TYPE_CODE_SEQUENCE,
+    tags::SEGMENTED_PROPERTY_TYPE_MODIFIER_CODE_SEQUENCE,
+];
+
+/// Coding schemes of a technical code item (rule 6): DICOM, SNOMED CT (and its SRT
+/// predecessor), LOINC, UCUM, FMA, RadLex, NCI Thesaurus. Local schemes (`99…`, `L`) can
+/// define any code, so their items are cleaned.
+pub const STANDARD_CODING_SCHEMES: &[&str] =
+    &["DCM", "SCT", "SRT", "LN", "UCUM", "FMA", "RADLEX", "NCIt"];
+
+/// The attributes of a code item (Code Sequence Macro, PS3.3 Table 8.8-1) kept in a
+/// technical code item and emptied in any other item (rule 6). LongCodeValue,
+/// URNCodeValue, MappingResourceName and the context group versions are not kept anywhere.
+pub const CODE_ITEM_ATTRIBUTES: &[Tag] = &[
+    tags::CODE_VALUE,
+    tags::CODING_SCHEME_DESIGNATOR,
+    tags::CODING_SCHEME_VERSION,
+    tags::CODE_MEANING,
+    tags::MAPPING_RESOURCE,
+    tags::CONTEXT_IDENTIFIER,
+    tags::CONTEXT_GROUP_EXTENSION_FLAG,
+];
+
+/// Manufacturer (0008,0070) values written out by rule 2, in this spelling, when the input
+/// names one of them (ignoring case and padding): makers of imaging equipment. Any other
+/// value is emptied (the attribute is Type 2): a free-text field is not copied.
+pub const KNOWN_MANUFACTURERS: &[&str] = &[
+    "SIEMENS",
+    "Siemens Healthineers",
+    "GE MEDICAL SYSTEMS",
+    "GE Healthcare",
+    "Philips",
+    "Philips Medical Systems",
+    "Philips Healthcare",
+    "TOSHIBA",
+    "Canon Medical Systems",
+    "FUJIFILM Corporation",
+    "Hitachi Medical Corporation",
+    "Hologic",
+    "Carestream Health",
+    "Agfa",
+    "United Imaging Healthcare",
+    "Planmeca",
+    "Stryker",
+    "Brainlab",
+];
+
+/// BodyPartExamined (0018,0015) values kept by rule 2: the PS3.16 Annex L defined terms
+/// for the lower limb. Any other value is emptied.
+pub const KNOWN_BODY_PARTS: &[&str] = &[
+    "KNEE",
+    "LEG",
+    "LOWER LIMB",
+    "EXTREMITY",
+    "HIP",
+    "FEMUR",
+    "TIBIA",
+    "FIBULA",
+    "PATELLA",
+    "ANKLE",
+    "FOOT",
 ];
 
 /// UID attributes naming a class or a transfer syntax rather than an instance: kept as they
@@ -639,9 +787,47 @@ fn tag_record(tag: Tag) -> String {
     format!("tag {tag}")
 }
 
+/// `Ok` when BurnedInAnnotation holds exactly one value, `NO` (CS padding, leading or
+/// trailing spaces and trailing NULs, ignored); otherwise a description of what it holds.
+/// `YES`, `yes`, `no`, an empty value, several values (`YES\NO`, `NO\NO`) and a value
+/// that is not text all fail: only an explicit NO says the pixels carry no text.
+fn burned_in_annotation_is_no(e: &InMemElement) -> std::result::Result<(), String> {
+    if e.vr() != VR::CS {
+        return Err(format!("of VR {:?} instead of CS", e.vr()));
+    }
+    let values = match e.value() {
+        Value::Primitive(PrimitiveValue::Empty) => return Err("empty".to_string()),
+        Value::Primitive(p @ (PrimitiveValue::Str(_) | PrimitiveValue::Strs(_))) => {
+            p.to_multi_str()
+        }
+        _ => return Err("not a text value".to_string()),
+    };
+    let shown: Vec<String> = values
+        .iter()
+        .map(|v| {
+            v.chars()
+                .take(16)
+                .collect::<String>()
+                .escape_debug()
+                .to_string()
+        })
+        .collect();
+    match values.as_ref() {
+        [v] if v.trim_end_matches(['\0', ' ']).trim_start_matches(' ') == "NO" => Ok(()),
+        [] => Err("empty".to_string()),
+        [_] => Err(format!("\"{}\"", shown[0])),
+        _ => Err(format!(
+            "{} values (\"{}\")",
+            values.len(),
+            shown.join("\\")
+        )),
+    }
+}
+
 /// De-identifies `obj` in place; `source` names the file in errors.
 ///
-/// Refuses (without changing `obj`) BurnedInAnnotation = YES, DICOMDIR file-set indexes
+/// Refuses (without changing `obj`) a BurnedInAnnotation other than exactly `NO` (see
+/// [`burned_in_annotation_is_no`]; an absent one is accepted), DICOMDIR file-set indexes
 /// and objects without a SOPInstanceUID. Afterwards PatientIdentityRemoved is `YES`,
 /// DeidentificationMethod and its code sequence (113100, DCM) are set,
 /// LongitudinalTemporalInformationModified is `REMOVED`, and the file meta carries the new
@@ -652,16 +838,17 @@ pub fn deid_object(
     opts: &DeidOptions,
 ) -> Result<DeidReport> {
     opts.validate()?;
-    if let Some(e) = obj.get(tags::BURNED_IN_ANNOTATION) {
-        let v = e.to_str().map(|s| s.trim().to_ascii_uppercase());
-        if v.as_deref().unwrap_or("") == "YES" {
-            return Err(Error::at_record(
-                source,
-                tag_record(tags::BURNED_IN_ANNOTATION),
-                "BurnedInAnnotation is YES: the pixels may show the patient's identity, \
-                 which header de-identification cannot remove; refused",
-            ));
-        }
+    if let Some(e) = obj.get(tags::BURNED_IN_ANNOTATION)
+        && let Err(found) = burned_in_annotation_is_no(e)
+    {
+        return Err(Error::at_record(
+            source,
+            tag_record(tags::BURNED_IN_ANNOTATION),
+            format!(
+                "BurnedInAnnotation is {found}, not NO: the pixels may show the patient's \
+                 identity, which header de-identification cannot remove; refused"
+            ),
+        ));
     }
     if obj.meta().media_storage_sop_class_uid() == MEDIA_STORAGE_DIRECTORY_STORAGE {
         return Err(Error::at_record(
@@ -688,7 +875,7 @@ pub fn deid_object(
     };
     let dataset: &mut InMemDicomObject = obj;
     let original = std::mem::replace(dataset, InMemDicomObject::new_empty());
-    *dataset = cleaner.dataset(original);
+    *dataset = cleaner.dataset(original, None);
 
     let put_cs = |o: &mut InMemDicomObject, tag: Tag, v: &str| {
         o.put(DataElement::new(tag, VR::CS, PrimitiveValue::from(v)));
@@ -756,17 +943,24 @@ struct Cleaner<'a> {
 }
 
 impl Cleaner<'_> {
-    fn dataset(&mut self, ds: InMemDicomObject) -> InMemDicomObject {
-        let kept: Vec<InMemElement> = ds.into_iter().filter_map(|e| self.element(e)).collect();
+    /// Cleans a data set: the top level (`parent` `None`) or an item of the sequence
+    /// `parent`.
+    fn dataset(&mut self, ds: InMemDicomObject, parent: Option<Tag>) -> InMemDicomObject {
+        let code_ok = technical_code_item(parent, &ds);
+        let kept: Vec<InMemElement> = ds
+            .into_iter()
+            .filter_map(|e| self.element(e, code_ok))
+            .collect();
         InMemDicomObject::from_element_iter(kept)
     }
 
-    fn element(&mut self, e: InMemElement) -> Option<InMemElement> {
+    /// Rule 1 and unknown VRs: true (and counted) when `e` is removed whatever its value.
+    fn structurally_removed(&mut self, e: &InMemElement) -> bool {
         let tag = e.tag();
         let (group, element) = (tag.group(), tag.element());
         if group % 2 == 1 {
             self.counts.private_removed += 1;
-            return None;
+            return true;
         }
         if element == 0
             || group == 0x0002
@@ -774,27 +968,74 @@ impl Cleaner<'_> {
             || (0x6000..=0x60FF).contains(&group)
         {
             self.counts.removed += 1;
-            return None;
+            return true;
         }
-        let vr = e.vr();
-        if vr == VR::UN {
+        if e.vr() == VR::UN {
             self.counts.unknown_removed += 1;
+            return true;
+        }
+        false
+    }
+
+    /// One attribute of a data set; `code_ok` says the data set is a technical code item.
+    fn element(&mut self, e: InMemElement, code_ok: bool) -> Option<InMemElement> {
+        if self.structurally_removed(&e) {
             return None;
         }
+        let (tag, vr) = (e.tag(), e.vr());
         if let Some(action) = profile_action(tag) {
             return self.apply(e, action);
+        }
+        if let Some(rule) = equipment_rule(tag) {
+            return Some(self.equipment(e, rule));
+        }
+        if CODE_ITEM_ATTRIBUTES.contains(&tag) {
+            let keep = code_ok && (vr != VR::CS || well_formed_cs(&e));
+            return Some(if keep { e } else { self.emptied(e) });
         }
         match vr {
             VR::SQ => self.sequence(e),
             VR::UI if CLASS_UID_ATTRIBUTES.contains(&tag) => Some(e),
             VR::UI => self.uids(e),
+            VR::CS if TECHNICAL_CS_ATTRIBUTES.contains(&tag) && well_formed_cs(&e) => Some(e),
+            VR::CS => Some(self.emptied(e)),
             vr if FREE_TEXT_VRS.contains(&vr) && !SAFE_TEXT_ATTRIBUTES.contains(&tag) => {
-                if !matches!(e.value(), Value::Primitive(PrimitiveValue::Empty)) {
-                    self.counts.free_text_emptied += 1;
-                }
-                Some(DataElement::new(tag, vr, PrimitiveValue::Empty))
+                Some(self.emptied(e))
             }
             _ => Some(e),
+        }
+    }
+
+    /// `e` with a zero-length value, counted as free text emptied (rules 2, 4, 5 and 6).
+    fn emptied(&mut self, e: InMemElement) -> InMemElement {
+        if !matches!(e.value(), Value::Primitive(PrimitiveValue::Empty)) {
+            self.counts.free_text_emptied += 1;
+        }
+        DataElement::new(e.tag(), e.vr(), PrimitiveValue::Empty)
+    }
+
+    /// Rule 2: Manufacturer, ManufacturerModelName and BodyPartExamined.
+    fn equipment(&mut self, e: InMemElement, rule: EquipmentRule) -> InMemElement {
+        let allowed: &[&str] = match rule {
+            EquipmentRule::Empty => &[],
+            EquipmentRule::OneOf(list) => list,
+        };
+        let value = match e.value() {
+            Value::Primitive(p @ (PrimitiveValue::Str(_) | PrimitiveValue::Strs(_))) => {
+                let v = p.to_multi_str();
+                match v.as_ref() {
+                    [one] => Some(one.trim_end_matches(['\0', ' ']).trim_start().to_string()),
+                    _ => None,
+                }
+            }
+            _ => None,
+        };
+        let known =
+            value.and_then(|v| allowed.iter().find(|a| a.eq_ignore_ascii_case(&v)).copied());
+        match known {
+            // Written from the list, not copied from the input.
+            Some(name) => DataElement::new(e.tag(), e.vr(), PrimitiveValue::from(name)),
+            None => self.emptied(e),
         }
     }
 
@@ -823,12 +1064,11 @@ impl Cleaner<'_> {
                 self.counts.emptied += 1;
                 Some(DataElement::new(tag, vr, PrimitiveValue::Empty))
             }
-            (Action::D | Action::U, VR::SQ) => {
-                if action == Action::D {
-                    self.counts.dummied += 1;
-                }
-                self.sequence(e)
+            (Action::D, VR::SQ) => {
+                self.counts.dummied += 1;
+                self.dummy_sequence(e)
             }
+            (Action::U, VR::SQ) => self.sequence(e),
             (_, VR::UI) => self.uids(e),
             (Action::D, _) => {
                 self.counts.dummied += 1;
@@ -841,6 +1081,7 @@ impl Cleaner<'_> {
         }
     }
 
+    /// A kept sequence: every item cleaned by the same rules as the top level.
     fn sequence(&mut self, e: InMemElement) -> Option<InMemElement> {
         let tag = e.tag();
         match e.into_value() {
@@ -848,7 +1089,7 @@ impl Cleaner<'_> {
                 let items: Vec<InMemDicomObject> = seq
                     .into_items()
                     .into_iter()
-                    .map(|item| self.dataset(item))
+                    .map(|item| self.dataset(item, Some(tag)))
                     .collect();
                 Some(DataElement::new(tag, VR::SQ, DataSetSequence::from(items)))
             }
@@ -857,6 +1098,50 @@ impl Cleaner<'_> {
                 None
             }
         }
+    }
+
+    /// Action D on a sequence: the items stay (so a Type 1 sequence keeps its structure),
+    /// but every value in them, at any depth, is a dummy ([`dummy_value`]); UIDs get their
+    /// keyed replacement, class UIDs stay, private and unknown-VR attributes go. Nothing of
+    /// the original values is kept, not even the code values and meanings of a
+    /// PersonIdentificationCodeSequence.
+    fn dummy_sequence(&mut self, e: InMemElement) -> Option<InMemElement> {
+        let tag = e.tag();
+        match e.into_value() {
+            Value::Sequence(seq) => {
+                let items: Vec<InMemDicomObject> = seq
+                    .into_items()
+                    .into_iter()
+                    .map(|item| self.dummy_dataset(item))
+                    .collect();
+                Some(DataElement::new(tag, VR::SQ, DataSetSequence::from(items)))
+            }
+            _ => {
+                self.counts.removed += 1;
+                None
+            }
+        }
+    }
+
+    fn dummy_dataset(&mut self, ds: InMemDicomObject) -> InMemDicomObject {
+        let mut kept = Vec::new();
+        for e in ds {
+            if self.structurally_removed(&e) {
+                continue;
+            }
+            let (tag, vr) = (e.tag(), e.vr());
+            let out = match vr {
+                VR::SQ => self.dummy_sequence(e),
+                VR::UI if CLASS_UID_ATTRIBUTES.contains(&tag) => Some(e),
+                VR::UI => self.uids(e),
+                _ => {
+                    self.counts.dummied += 1;
+                    Some(DataElement::new(tag, vr, dummy_value(vr)))
+                }
+            };
+            kept.extend(out);
+        }
+        InMemDicomObject::from_element_iter(kept)
     }
 
     fn uids(&mut self, e: InMemElement) -> Option<InMemElement> {
@@ -903,6 +1188,88 @@ fn dummy_value(vr: VR) -> PrimitiveValue {
         VR::FD => PrimitiveValue::F64(C::from_elem(0.0, 1)),
         _ => PrimitiveValue::Empty,
     }
+}
+
+/// Rule 2 for one attribute outside Table E.1-1 (see [`equipment_rule`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EquipmentRule {
+    /// Always emptied.
+    Empty,
+    /// Written in the list's spelling when the input holds one of these values (ignoring
+    /// case and padding), else emptied.
+    OneOf(&'static [&'static str]),
+}
+
+/// Rule 2: the attributes outside Table E.1-1 that a review found copied verbatim.
+/// Manufacturer (Type 2) keeps only a [`KNOWN_MANUFACTURERS`] name, ManufacturerModelName
+/// is emptied (a model name is free text and, with the maker, narrows down the site), and
+/// BodyPartExamined keeps only a [`KNOWN_BODY_PARTS`] term.
+pub fn equipment_rule(tag: Tag) -> Option<EquipmentRule> {
+    match tag {
+        tags::MANUFACTURER => Some(EquipmentRule::OneOf(KNOWN_MANUFACTURERS)),
+        tags::MANUFACTURER_MODEL_NAME => Some(EquipmentRule::Empty),
+        tags::BODY_PART_EXAMINED => Some(EquipmentRule::OneOf(KNOWN_BODY_PARTS)),
+        _ => None,
+    }
+}
+
+/// True when every value of `e` is a well-formed Code String: 1 to 16 characters of
+/// `A`–`Z`, `0`–`9`, space and `_` (padding ignored). An empty value is well formed.
+fn well_formed_cs(e: &InMemElement) -> bool {
+    match e.value() {
+        Value::Primitive(PrimitiveValue::Empty) => true,
+        Value::Primitive(p @ (PrimitiveValue::Str(_) | PrimitiveValue::Strs(_))) => {
+            p.to_multi_str().iter().all(|v| {
+                let v = v.trim_end_matches(['\0', ' ']);
+                v.len() <= 16
+                    && v.bytes()
+                        .all(|b| b.is_ascii_uppercase() || b.is_ascii_digit() || b" _".contains(&b))
+            })
+        }
+        _ => false,
+    }
+}
+
+/// Rule 6: true when `item`, an item of the sequence `parent`, is a technical code item:
+/// `parent` is one of [`TECHNICAL_CODE_SEQUENCES`], CodingSchemeDesignator is one of
+/// [`STANDARD_CODING_SCHEMES`], CodeValue is one value of at most 16 characters without
+/// spaces (letters, digits and `-._:/[]{}%*'^+` for UCUM units), CodeMeaning is one value of at most
+/// 64 printable ASCII characters, and CodingSchemeVersion, if present, is one short
+/// version string. Only then are the code attributes ([`CODE_ITEM_ATTRIBUTES`]) kept.
+fn technical_code_item(parent: Option<Tag>, item: &InMemDicomObject) -> bool {
+    if !parent.is_some_and(|p| TECHNICAL_CODE_SEQUENCES.contains(&p)) {
+        return false;
+    }
+    let single = |tag: Tag| -> Option<String> {
+        let e = item.get(tag)?;
+        match e.value() {
+            Value::Primitive(p @ (PrimitiveValue::Str(_) | PrimitiveValue::Strs(_))) => {
+                let v = p.to_multi_str();
+                match v.as_ref() {
+                    [one] => Some(one.trim_end_matches(['\0', ' ']).trim_start().to_string()),
+                    _ => None,
+                }
+            }
+            _ => None,
+        }
+    };
+    let scheme_ok = single(tags::CODING_SCHEME_DESIGNATOR)
+        .is_some_and(|s| STANDARD_CODING_SCHEMES.contains(&s.as_str()));
+    let value_ok = single(tags::CODE_VALUE).is_some_and(|v| {
+        (1..=16).contains(&v.len())
+            && v.bytes()
+                .all(|b| b.is_ascii_alphanumeric() || b"-._:/[]{}%*'^+".contains(&b))
+    });
+    let meaning_ok = single(tags::CODE_MEANING).is_some_and(|m| {
+        (1..=64).contains(&m.len()) && m.bytes().all(|b| (0x20..0x7F).contains(&b) && b != b'\\')
+    });
+    let version_ok = item.get(tags::CODING_SCHEME_VERSION).is_none()
+        || single(tags::CODING_SCHEME_VERSION).is_some_and(|v| {
+            v.len() <= 16
+                && v.bytes()
+                    .all(|b| b.is_ascii_alphanumeric() || b"-._".contains(&b))
+        });
+    scheme_ok && value_ok && meaning_ok && version_ok
 }
 
 /// What happened to one input file.
@@ -1331,8 +1698,7 @@ mod tests {
         tags::SOP_CLASS_UID,
         tags::IMAGE_TYPE,
         tags::MODALITY,
-        tags::MANUFACTURER,
-        tags::MANUFACTURER_MODEL_NAME,
+        tags::BODY_PART_EXAMINED,
         tags::SLICE_THICKNESS,
         tags::KVP,
         tags::SPACING_BETWEEN_SLICES,
@@ -1523,6 +1889,9 @@ mod tests {
             assert_eq!(strs(&out, tags::PATIENT_NAME), "");
             assert_eq!(strs(&out, tags::PATIENT_ID), "");
             assert!(out.get(tags::INSTITUTION_NAME).is_none());
+            // Rule 2: "ACME Medical" is no known maker, and model names are never kept.
+            assert_eq!(strs(&out, tags::MANUFACTURER), "");
+            assert_eq!(strs(&out, tags::MANUFACTURER_MODEL_NAME), "");
             assert!(out.get(Tag(0x0009, 0x0010)).is_none());
             for tag in PRESERVED {
                 assert_eq!(
