@@ -486,3 +486,249 @@ fn finding_14_leftovers_are_swept_and_a_damaged_manifest_is_repaired() {
         "a forced rebuild through a damaged manifest differs"
     );
 }
+
+/// Finding 12 (the plan part): a plan landmark's free-text name reached `cases/<id>.json`.
+/// Now unknown landmarks are counted, and no output holds their names.
+#[test]
+fn finding_12_plan_landmark_names_never_reach_the_dataset() {
+    let tmp = tempdir();
+    let case = fixture_copy(&tmp.path().join("case"), "AC-L", None);
+    let plan = case.join("plan.json");
+    let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(&plan).unwrap()).unwrap();
+    let first = v["landmarks"]
+        .as_object()
+        .unwrap()
+        .values()
+        .next()
+        .unwrap()
+        .clone();
+    v["landmarks"]["note Jane Roe 1962-04-01"] = first;
+    std::fs::write(&plan, serde_json::to_vec_pretty(&v).unwrap()).unwrap();
+    let ds = tmp.path().join("ds");
+    let r = arthrocut(&[
+        "build",
+        case.to_str().unwrap(),
+        "--out",
+        ds.to_str().unwrap(),
+    ]);
+    assert!(r.ok, "{}", r.stderr);
+    for (rel, bytes) in snapshot(&ds) {
+        assert!(
+            !bytes.windows(8).any(|w| w == b"Jane Roe"),
+            "{rel} holds a landmark's free-text name"
+        );
+    }
+    let record: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ds.join("cases/AC-L.json")).unwrap()).unwrap();
+    assert_eq!(record["pit"]["unknown_landmarks"], 1);
+}
+
+/// Finding 6, the `validate` side: a broken PNG in a dataset (its manifest entry updated to
+/// match, as a careless copy tool would leave it) passed. Now `validate` decodes every image
+/// it lists, and names the file.
+#[test]
+fn finding_06_validate_decodes_every_image_it_lists() {
+    let tmp = tempdir();
+    let ds = tmp.path().join("ds");
+    let d = ds.to_str().unwrap();
+    let r = arthrocut(&["build", fixture().to_str().unwrap(), "--out", d]);
+    assert!(r.ok, "{}", r.stderr);
+    let r = arthrocut(&["validate", d]);
+    assert!(r.ok, "{}{}", r.stdout, r.stderr);
+    let rel = pngs(&ds.join("images/AC-B3B6369F"))
+        .into_iter()
+        .map(|p| p.strip_prefix(&ds).unwrap().to_string_lossy().into_owned())
+        .find(|p| p.contains("/rgb_"))
+        .unwrap();
+    let mut raw = std::fs::read(ds.join(&rel)).unwrap();
+    let i = raw.windows(4).position(|w| w == b"IDAT").unwrap();
+    raw[i + 6] ^= 0x10;
+    std::fs::write(ds.join(&rel), &raw).unwrap();
+    let mp = ds.join("manifest.json");
+    let mut m: serde_json::Value = serde_json::from_slice(&std::fs::read(&mp).unwrap()).unwrap();
+    for f in m["files"].as_array_mut().unwrap() {
+        if f["path"] == rel.as_str() {
+            f["blake3"] = blake3::hash(&raw).to_hex().to_string().into();
+        }
+    }
+    std::fs::write(&mp, serde_json::to_vec_pretty(&m).unwrap()).unwrap();
+    let r = arthrocut(&["validate", d]);
+    assert!(!r.ok, "a broken image validated");
+    assert!(
+        r.stdout.contains(&rel) && r.stdout.contains("does not decode"),
+        "{}{}",
+        r.stdout,
+        r.stderr
+    );
+}
+
+/// Finding 5: memory. A colour PNG with a 2 GiB tail panicked inside arrow at 6.3 GB, and a
+/// 2 MB `mr.nii.gz` declaring 2048×1024×1024 voxels took 8.4 GB. Both are refused before
+/// the bulk read, naming the file, and the process stays far below the documented bound.
+#[test]
+fn finding_05_bombs_are_refused_before_they_are_read() {
+    let tmp = tempdir();
+    // The NIfTI bomb: a header declaring 2^31 uint8 voxels over a short gzip stream.
+    let case = fixture_copy(&tmp.path().join("nifti"), "AC-N", None);
+    let mr = case.join("imaging/mr.nii.gz");
+    let raw = {
+        use std::io::Read as _;
+        let mut out = Vec::new();
+        flate2::read::MultiGzDecoder::new(std::fs::File::open(&mr).unwrap())
+            .read_to_end(&mut out)
+            .unwrap();
+        out
+    };
+    let mut hdr = raw[..352].to_vec();
+    for (k, v) in [(42usize, 2048i16), (44, 1024), (46, 1024)] {
+        hdr[k..k + 2].copy_from_slice(&v.to_le_bytes());
+    }
+    hdr[70..72].copy_from_slice(&2i16.to_le_bytes()); // datatype uint8
+    hdr[72..74].copy_from_slice(&8i16.to_le_bytes());
+    let mut body = hdr;
+    body.extend(std::iter::repeat_n(0u8, 1 << 20));
+    let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::best());
+    std::io::Write::write_all(&mut gz, &body).unwrap();
+    std::fs::write(&mr, gz.finish().unwrap()).unwrap();
+    // The PNG bomb: one colour frame followed by a sparse 2 GiB tail (no disk used).
+    let png_case = fixture_copy(&tmp.path().join("png"), "AC-P", None);
+    let frame = pngs(&png_case.join("rgbd/color"))
+        .into_iter()
+        .next()
+        .unwrap();
+    let f = std::fs::OpenOptions::new()
+        .write(true)
+        .open(&frame)
+        .unwrap();
+    f.set_len(2 << 30).unwrap();
+    drop(f);
+
+    for (case, file) in [(&case, "mr.nii.gz"), (&png_case, ".png")] {
+        let ds = tmp.path().join(format!(
+            "ds-{}",
+            case.file_name().unwrap().to_string_lossy()
+        ));
+        let (ok, out) = run_python(
+            "peak_rss.py",
+            &[
+                env!("CARGO_BIN_EXE_arthrocut").as_ref(),
+                "build".as_ref(),
+                case.as_os_str(),
+                "--out".as_ref(),
+                ds.as_os_str(),
+            ],
+        );
+        assert!(ok, "{out}");
+        let peak_kib: u64 = out
+            .lines()
+            .find_map(|l| l.strip_prefix("peak_rss_kib "))
+            .unwrap()
+            .trim()
+            .parse()
+            .unwrap();
+        assert!(out.contains("exit 1"), "{file}: not refused: {out}");
+        assert!(out.contains(file) && out.contains("limit"), "{file}: {out}");
+        assert!(!out.contains("panicked"), "{out}");
+        // The documented bound is 2 GiB; a refusal before the bulk read stays far below.
+        assert!(peak_kib < 512 << 10, "{file}: peak RSS {peak_kib} KiB");
+    }
+}
+
+/// Findings 7 and 9: a FIFO, a link to /dev/zero, a link loop or a link to /usr in the case
+/// folder hung the input hash, and links out of the case were followed silently. Now only
+/// the files the contract names are read or hashed, only regular files inside the case, and
+/// a link out of it is refused unless `files.allow_outside_links` (recorded).
+#[cfg(unix)]
+#[test]
+fn finding_07_and_09_only_contract_files_inside_the_case_are_read() {
+    use std::os::unix::fs::symlink;
+    let tmp = tempdir();
+    let build = |case: &std::path::Path| -> Run {
+        let root = case.parent().unwrap();
+        let ds = tmp.path().join(format!(
+            "ds-{}",
+            root.file_name().unwrap().to_string_lossy()
+        ));
+        arthrocut(&[
+            "build-all",
+            case.parent().unwrap().to_str().unwrap(),
+            "--out",
+            ds.to_str().unwrap(),
+            "--force",
+        ])
+    };
+    // Junk the contract does not name: ignored, and no hang.
+    let ok_root = tmp.path().join("junk");
+    let case = fixture_copy(&ok_root.join("c"), "AC-J", None);
+    let fifo = case.join("notes.fifo");
+    assert!(
+        std::process::Command::new("mkfifo")
+            .arg(&fifo)
+            .status()
+            .unwrap()
+            .success()
+    );
+    symlink("/dev/zero", case.join("zero")).unwrap();
+    symlink(case.join("loop"), case.join("loop")).unwrap();
+    symlink("/usr", case.join("usr")).unwrap();
+    let r = build(&case);
+    assert!(r.ok, "{}{}", r.stdout, r.stderr);
+
+    // Inside a named folder, or as a named file: refused, naming it.
+    let probes: [(&str, fn(&std::path::Path)); 4] = [
+        ("fifo", |c| {
+            std::process::Command::new("mkfifo")
+                .arg(c.join("rgbd/x.fifo"))
+                .status()
+                .unwrap();
+        }),
+        ("dev-zero", |c| {
+            symlink("/dev/zero", c.join("rgbd/zero.png")).unwrap()
+        }),
+        ("loop", |c| {
+            symlink(c.join("rgbd"), c.join("rgbd/again")).unwrap()
+        }),
+        ("outside", |c| {
+            let plan = c.join("plan.json");
+            let out = c
+                .parent()
+                .unwrap()
+                .parent()
+                .unwrap()
+                .join("elsewhere-plan.json");
+            std::fs::rename(&plan, &out).unwrap();
+            symlink(&out, &plan).unwrap();
+        }),
+    ];
+    for (label, apply) in probes {
+        let root = tmp.path().join(label);
+        let case = fixture_copy(&root.join("c"), "AC-Q", None);
+        apply(&case);
+        let r = build(&case);
+        let all = format!("{}{}", r.stdout, r.stderr);
+        assert!(!r.ok, "{label}: built: {all}");
+        assert!(
+            all.contains("case.toml") && all.contains("files."),
+            "{label}: {all}"
+        );
+        if label == "outside" {
+            assert!(all.contains("allow_outside_links"), "{all}");
+            // Allowed, and recorded.
+            let toml = case.join("case.toml");
+            let t = std::fs::read_to_string(&toml).unwrap();
+            std::fs::write(
+                &toml,
+                t.replacen("[files]\n", "[files]\nallow_outside_links = true\n", 1),
+            )
+            .unwrap();
+            let r = build(&case);
+            assert!(r.ok, "{}{}", r.stdout, r.stderr);
+            let rec =
+                std::fs::read_to_string(tmp.path().join("ds-outside/cases/AC-Q.json")).unwrap();
+            assert!(
+                rec.contains("\"allow_outside_links\": true"),
+                "not recorded"
+            );
+        }
+    }
+}

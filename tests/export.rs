@@ -552,14 +552,15 @@ fn build_all_merges_the_dataset_statistics_once_and_a_rerun_completes_them() {
         serde_json::to_string_pretty(&cut).unwrap() + "\n",
     )
     .unwrap();
+    // `validate` completes the merge first, as the next build would (docs/reliability.md).
     let v = validate(&ds);
-    assert!(!v.ok, "validate takes empty statistics: {}", v.stdout);
-    assert!(
-        (v.stdout.clone() + &v.stderr).contains("`stats` is empty"),
-        "{}{}",
-        v.stdout,
-        v.stderr
-    );
+    assert!(v.ok, "{}{}", v.stdout, v.stderr);
+    assert!(std::fs::read(ds.join("manifest.json")).unwrap() == done);
+    std::fs::write(
+        ds.join("manifest.json"),
+        serde_json::to_string_pretty(&cut).unwrap() + "\n",
+    )
+    .unwrap();
     let again = build_all(root, &ds, &["--json"]);
     assert!(again.ok, "{}", again.stderr);
     assert!(statuses(&again.stdout).iter().all(|(_, s)| s == "skipped"));

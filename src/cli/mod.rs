@@ -670,6 +670,10 @@ pub struct DatasetArgs {
     /// reversed for short ids by trying every value.
     #[arg(long)]
     public_subject_hash: bool,
+    /// Largest CT or MR read, in voxels (default 2^28 = 268,435,456, 1 GiB as f32): a
+    /// header declaring more is refused before any voxel is read.
+    #[arg(long, default_value_t = 1 << 28)]
+    max_voxels: u64,
 }
 
 impl DatasetArgs {
@@ -702,6 +706,7 @@ impl DatasetArgs {
             self.subject_key.as_deref(),
             self.public_subject_hash,
         )?;
+        o.volume_limits.max_voxels = self.max_voxels;
         o.exclude_failing = self.exclude_failing;
         o.accept_uncertain_clocks = self.accept_uncertain_clocks;
         if let Some(c) = &self.curation {

@@ -365,27 +365,27 @@ pub struct PreparedCase {
 /// aligned. Stage times are wall-clock intervals that sum to the elapsed time: a stage runs
 /// from the end of the one before to the end of its last task.
 pub fn prepare_case(case_dir: &Path, times: &mut StageTimes) -> Result<PreparedCase> {
-    prepare_case_with(case_dir, times, &Default::default())
+    prepare_case_with(case_dir, times, &Default::default(), &Default::default())
 }
 
-/// [`prepare_case`] with the align stage's options.
+/// [`prepare_case`] with the align stage's and the imaging reader's options.
 pub fn prepare_case_with(
     case_dir: &Path,
     times: &mut StageTimes,
     align: &crate::align::timeline::AlignOptions,
+    preop_options: &crate::ingest::preop::PreopOptions,
 ) -> Result<PreparedCase> {
     use crate::tokenize::run::{case_depth, case_pit, tokenize_case_with};
     let t0 = Instant::now();
     let case = Case::open(case_dir)?;
-    let preop_options = crate::ingest::preop::PreopOptions::default();
     let token_options = crate::tokenize::run::TokenizeOptions::default();
     let (plan, registration) =
-        crate::ingest::preop::read_plan_and_registration(&case, &preop_options)?;
+        crate::ingest::preop::read_plan_and_registration(&case, preop_options)?;
     let (imaging, intraop) = rayon::join(
         || -> Result<_> {
             let preop = crate::ingest::preop::read_preop_with(
                 &case,
-                &preop_options,
+                preop_options,
                 plan.clone(),
                 registration.clone(),
             )?;
@@ -463,6 +463,8 @@ pub struct BuildOptions {
     /// Build although a clock fit is over `clock.max_uncertainty_ms` (recorded in the
     /// manifest's settings and flagged per case).
     pub accept_uncertain_clocks: bool,
+    /// Largest CT or MR read (`--max-voxels`).
+    pub volume_limits: crate::ingest::volume::VolumeLimits,
 }
 
 impl Default for BuildOptions {
@@ -477,6 +479,7 @@ impl Default for BuildOptions {
             curation: Default::default(),
             merge_stats: true,
             accept_uncertain_clocks: false,
+            volume_limits: Default::default(),
         }
     }
 }
@@ -574,7 +577,9 @@ pub fn stage_case(case_dir: &Path, dataset: &Path, options: &BuildOptions) -> Re
         accept_uncertain_clocks: options.accept_uncertain_clocks,
         ..Default::default()
     };
-    let prepared = prepare_case_with(case_dir, &mut times, &align)?;
+    let mut preop = crate::ingest::preop::PreopOptions::default();
+    preop.dicom.limits = options.volume_limits;
+    let prepared = prepare_case_with(case_dir, &mut times, &align, &preop)?;
     // QA (issue 8): curation flags for the case record, series for the report.
     let flags = super::curation::evaluate(&prepared, &options.curation);
     let series = super::series::case_series(&prepared);
@@ -752,10 +757,12 @@ pub fn stage_case(case_dir: &Path, dataset: &Path, options: &BuildOptions) -> Re
         "pit": {
             "femur": tokens.pit.femur,
             "tibia": tokens.pit.tibia,
-            "unknown_landmarks": tokens.pit.unknown_landmarks,
+            // Counted, never named: a landmark's name is free text (PHI may hide there).
+            "unknown_landmarks": tokens.pit.unknown_landmarks.len(),
         },
         "stats": sketches,
         "curation": { "flags": flags },
+        "inputs": { "allow_outside_links": case.manifest.files.allow_outside_links },
     });
     let case_entry = CaseEntry {
         split: split.into(),

@@ -287,13 +287,10 @@ pub fn build_or_skip(
             ),
         ));
     }
-    let recorded = (!force)
-        .then_some(manifest)
-        .flatten()
-        .and_then(|m| {
-            let h = m.inputs.get(&id).cloned()?;
-            outputs_complete(dataset, &m, &id).then_some(h)
-        });
+    let recorded = (!force).then_some(manifest).flatten().and_then(|m| {
+        let h = m.inputs.get(&id).cloned()?;
+        outputs_complete(dataset, &m, &id).then_some(h)
+    });
     let commit = |hash: String, staged: super::build::StagedCase| {
         staged.commit(
             dataset,

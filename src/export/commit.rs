@@ -255,6 +255,38 @@ pub fn recover(dataset: &Path) -> Result<usize> {
 mod tests {
     use super::*;
 
+    /// A kill between the journal and the manifest: `recover` completes the commit.
+    #[test]
+    fn a_journal_left_by_a_killed_commit_is_replayed() {
+        let d = tempfile::tempdir().unwrap();
+        std::fs::create_dir_all(d.path().join("shards/t")).unwrap();
+        std::fs::write(d.path().join("shards/t/old.parquet"), b"old").unwrap();
+        let dead = d.path().join(STAGING_DIR).join("4000000-0-C1");
+        std::fs::create_dir_all(dead.join("shards/t")).unwrap();
+        std::fs::write(dead.join("shards/t/new.parquet"), b"new").unwrap();
+        let mut m = Manifest::empty();
+        m.cases.insert("C1".into(), "cases/C1.json".into());
+        let journal = Journal {
+            moves: vec!["shards/t/new.parquet".into()],
+            removals: vec!["shards/t/old.parquet".into()],
+            manifest: m.clone(),
+        };
+        std::fs::write(dead.join(JOURNAL), serde_json::to_vec(&journal).unwrap()).unwrap();
+        // A staging folder of a dead process without a journal is only removed.
+        let unfinished = d.path().join(STAGING_DIR).join("4000001-0-C2");
+        std::fs::create_dir_all(&unfinished).unwrap();
+        assert_eq!(recover(d.path()).unwrap(), 1);
+        assert_eq!(
+            std::fs::read(d.path().join("shards/t/new.parquet")).unwrap(),
+            b"new"
+        );
+        assert!(!d.path().join("shards/t/old.parquet").exists());
+        assert!(!dead.exists() && !unfinished.exists());
+        assert_eq!(Manifest::read(d.path()).unwrap(), m);
+        assert_eq!(recover(d.path()).unwrap(), 0);
+    }
+
+    #[cfg(unix)]
     #[test]
     fn a_dropped_staging_folder_is_removed_and_links_are_refused() {
         let d = tempfile::tempdir().unwrap();

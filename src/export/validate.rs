@@ -38,7 +38,7 @@ pub struct ValidateReport {
     pub actions: usize,
     /// Sample targets checked against the grammar.
     pub targets: usize,
-    /// PIT images decoded.
+    /// Images decoded in full: PIT rows, frames-shard rows and every listed PNG file.
     pub images: usize,
     /// Everything wrong; empty for a valid dataset.
     pub problems: Vec<Problem>,
@@ -233,7 +233,7 @@ fn check_shard(
         check_samples(dataset, s, &path, actions, &mut out);
         return out;
     }
-    if !matches!(s.family.as_str(), "agt" | "pit") || !out.is_empty() {
+    if !matches!(s.family.as_str(), "agt" | "pit" | "frames") || !out.is_empty() {
         return out;
     }
     let batches = match read_all(&path) {
@@ -276,6 +276,28 @@ fn check_shard(
                     ));
                 }
             }
+        } else if s.family == "frames" {
+            for name in ["color", "depth_png"] {
+                let Some(png) = column::<BinaryArray>(b, name) else {
+                    bad!(format!("frames shard without a {name} column"));
+                    return out;
+                };
+                for i in 0..b.num_rows() {
+                    *images += 1;
+                    let bytes = png.value(i);
+                    let problem = if bytes.starts_with(&[0xFF, 0xD8]) {
+                        // A JPEG colour frame: decoded in full.
+                        image::load_from_memory_with_format(bytes, image::ImageFormat::Jpeg)
+                            .err()
+                            .map(|e| format!("JPEG does not decode: {e}"))
+                    } else {
+                        png_problem(bytes)
+                    };
+                    if let Some(m) = problem {
+                        bad!(format!("row {}: {name}: {m}", row + i));
+                    }
+                }
+            }
         } else {
             let (Some(png), Some(w), Some(h)) = (
                 column::<BinaryArray>(b, "png"),
@@ -287,6 +309,10 @@ fn check_shard(
             };
             for i in 0..b.num_rows() {
                 *images += 1;
+                if let Some(m) = png_problem(png.value(i)) {
+                    bad!(format!("row {}: {m}", row + i));
+                    continue;
+                }
                 let dec = png::Decoder::new(std::io::Cursor::new(png.value(i)));
                 match dec.read_info() {
                     Ok(reader) => {
@@ -309,6 +335,21 @@ fn check_shard(
         row += b.num_rows();
     }
     out
+}
+
+/// What is wrong with a PNG the dataset ships, if anything: it must decode in full (chunk
+/// lengths, CRCs, zlib; [`crate::ingest::png_clean`]) and hold no chunk the dataset never
+/// writes (text chunks may carry identifying data).
+fn png_problem(bytes: &[u8]) -> Option<String> {
+    use crate::ingest::png_clean::{PngLimits, clean_png};
+    match clean_png(bytes, &PngLimits::default()) {
+        Err(why) => Some(format!("PNG does not decode: {why}")),
+        Ok(c) if c.bytes != bytes => Some(format!(
+            "PNG holds chunks the dataset never writes ({})",
+            c.dropped.join(", ")
+        )),
+        Ok(_) => None,
+    }
 }
 
 /// The image tag of the dataset's template (`template.toml`), `<image>` if unreadable.
@@ -430,6 +471,12 @@ fn check_files(dataset: &Path, manifest: &Manifest, r: &mut ValidateReport) {
                 ),
             );
         }
+        if f.path.ends_with(".png") {
+            r.images += 1;
+            if let Some(m) = png_problem(&bytes) {
+                bad(&f.path, m);
+            }
+        }
         if f.path.ends_with(".jsonl") {
             for (n, line) in String::from_utf8_lossy(&bytes).lines().enumerate() {
                 let v: serde_json::Value = match serde_json::from_str(line) {
@@ -467,7 +514,7 @@ fn check_files(dataset: &Path, manifest: &Manifest, r: &mut ValidateReport) {
     while let Some(d) = dirs.pop() {
         for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
             let p = e.path();
-            if p.is_dir() {
+            if e.file_type().is_ok_and(|t| t.is_dir()) {
                 dirs.push(p);
                 continue;
             }

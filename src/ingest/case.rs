@@ -489,7 +489,12 @@ pub fn input_files(case_dir: &Path, manifest: &CaseManifest) -> Result<Vec<(Stri
         // A folder: every file below it; links inside are checked one by one, and a folder
         // reached twice (a loop) is refused.
         let mut seen = std::collections::BTreeSet::from([real]);
-        let mut dirs = vec![(p.clone(), rel.trim_end_matches('/').trim_start_matches("./").to_string())];
+        let mut dirs = vec![(
+            p.clone(),
+            rel.trim_end_matches('/')
+                .trim_start_matches("./")
+                .to_string(),
+        )];
         while let Some((d, drel)) = dirs.pop() {
             for e in std::fs::read_dir(&d).at(&d)? {
                 let e = e.at(&d)?;
@@ -502,7 +507,10 @@ pub fn input_files(case_dir: &Path, manifest: &CaseManifest) -> Result<Vec<(Stri
                     if t.is_dir() && !seen.insert(real) {
                         return Err(Error::invalid(
                             &toml,
-                            format!("files.{key}: {} links back into a folder above it (a loop)", path.display()),
+                            format!(
+                                "files.{key}: {} links back into a folder above it (a loop)",
+                                path.display()
+                            ),
                         ));
                     }
                 }

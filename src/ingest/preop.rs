@@ -9,7 +9,7 @@ use serde::Serialize;
 use super::case::{PLANE_IDS, Plan, RegisteredTransform, Registration, read_json};
 use super::case_streams::Case;
 use super::dicom::{DicomSeriesReader, read_dicom_series};
-use super::volume::{Modality, Volume, VolumeLimits};
+use super::volume::{Modality, Volume};
 use crate::error::{Error, Result};
 use crate::geom::{Pose, VolumeGeometry};
 
@@ -261,7 +261,7 @@ pub fn read_preop_with(
             let Some(rel) = &m.files.mr_nifti else {
                 return Ok(None);
             };
-            let mut mr = super::nifti::read_nifti(&case.path(rel), &VolumeLimits::default())?;
+            let mut mr = super::nifti::read_nifti(&case.path(rel), &options.dicom.limits)?;
             if mr.modality == Modality::Unknown {
                 mr.modality = Modality::Mr;
             }

@@ -103,14 +103,16 @@ impl Volume {
 /// Limits applied before any bulk read, so a hostile header cannot exhaust memory.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct VolumeLimits {
-    /// Largest number of voxels accepted (default 2³¹: 8 GiB of `f32`).
+    /// Largest number of voxels accepted (default 2²⁸ = 268 M: 1 GiB of `f32`, a
+    /// 512 × 512 × 1024 CT). With it `build` stays under 2 GiB of memory
+    /// (`docs/reliability.md`); a larger scan needs a larger limit (`--max-voxels`).
     pub max_voxels: u64,
 }
 
 impl Default for VolumeLimits {
     fn default() -> Self {
         VolumeLimits {
-            max_voxels: 1 << 31,
+            max_voxels: 1 << 28,
         }
     }
 }
