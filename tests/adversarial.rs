@@ -732,3 +732,140 @@ fn finding_07_and_09_only_contract_files_inside_the_case_are_read() {
         }
     }
 }
+
+/// Rewrites every cell of the columns named by `pick` in a space-separated RTDE CSV.
+fn scale_rtde(path: &std::path::Path, pick: fn(&str) -> bool, factor: f64) {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(' ').collect();
+    let mut out = vec![header.join(" ")];
+    for l in lines {
+        let cells: Vec<String> = l
+            .split(' ')
+            .zip(&header)
+            .map(|(c, h)| {
+                if pick(h) {
+                    format!("{:.7}", c.parse::<f64>().unwrap() * factor)
+                } else {
+                    c.to_string()
+                }
+            })
+            .collect();
+        out.push(cells.join(" "));
+    }
+    std::fs::write(path, out.join("\n") + "\n").unwrap();
+}
+
+/// Finding 10: plausible-looking wrong data was accepted without a word: NDI translations
+/// in metres, RTDE joints in degrees, a rescale slope that makes every voxel huge, a camera
+/// period or depth scale of 1e308. Each is now refused, naming the file and the value.
+#[test]
+fn finding_10_values_no_device_means_are_refused() {
+    type Break = fn(&std::path::Path);
+    let probes: [(&str, Break, &[&str]); 5] = [
+        (
+            "ndi-metres",
+            |c| {
+                let p = c.join("tracking/ndi_track.csv");
+                let text = std::fs::read_to_string(&p).unwrap();
+                let mut out = String::new();
+                for (n, line) in text.split_inclusive('\n').enumerate() {
+                    if n == 0 {
+                        out.push_str(line);
+                        continue;
+                    }
+                    let (body, eol) = line.split_at(line.trim_end_matches(['\r', '\n']).len());
+                    let mut cells: Vec<String> = body.split(',').map(String::from).collect();
+                    // Each tool block: Port, Frame, Time, Face, State, Q0..Qz, Tx..Tz, …: every
+                    // cell after a "Port" cell by 10..=12 is a translation.
+                    let ports: Vec<usize> = (0..cells.len())
+                        .filter(|&i| cells[i].starts_with("Port"))
+                        .collect();
+                    for p in ports {
+                        for k in p + 9..=p + 11 {
+                            if let Ok(v) = cells[k].parse::<f64>() {
+                                cells[k] = format!("{:.6}", v / 1000.0);
+                            }
+                        }
+                    }
+                    out.push_str(&cells.join(","));
+                    out.push_str(eol);
+                }
+                std::fs::write(&p, out).unwrap();
+            },
+            &["ndi_track.csv", "metres"],
+        ),
+        (
+            "rtde-degrees",
+            |c| {
+                scale_rtde(
+                    &c.join("robot/rtde.csv"),
+                    |h| h.contains("_q_"),
+                    180.0 / std::f64::consts::PI,
+                )
+            },
+            &["rtde.csv", "degrees"],
+        ),
+        (
+            "nifti-slope",
+            |c| {
+                use std::io::{Read as _, Write as _};
+                let p = c.join("imaging/mr.nii.gz");
+                let mut raw = Vec::new();
+                flate2::read::MultiGzDecoder::new(std::fs::File::open(&p).unwrap())
+                    .read_to_end(&mut raw)
+                    .unwrap();
+                raw[112..116].copy_from_slice(&1e30f32.to_le_bytes()); // scl_slope
+                let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+                gz.write_all(&raw).unwrap();
+                std::fs::write(&p, gz.finish().unwrap()).unwrap();
+            },
+            &["mr.nii.gz", "scl_slope"],
+        ),
+        (
+            "camera-period",
+            |c| {
+                let p = c.join("case.toml");
+                let t = std::fs::read_to_string(&p).unwrap();
+                std::fs::write(
+                    &p,
+                    t.replace("camera_period_ms = 1000.0", "camera_period_ms = 1e308"),
+                )
+                .unwrap();
+            },
+            &["case.toml", "camera_period_ms"],
+        ),
+        (
+            "depth-scale",
+            |c| {
+                let p = c.join("rgbd/intrinsics.json");
+                let mut v: serde_json::Value =
+                    serde_json::from_slice(&std::fs::read(&p).unwrap()).unwrap();
+                v["depth_scale"] = serde_json::json!(1e308);
+                std::fs::write(&p, serde_json::to_vec_pretty(&v).unwrap()).unwrap();
+            },
+            &["intrinsics.json", "depth_scale"],
+        ),
+    ];
+    let tmp = tempdir();
+    for (label, apply, expect) in probes {
+        let case = fixture_copy(&tmp.path().join(label), "AC-U", None);
+        apply(&case);
+        let ds = tmp.path().join(format!("ds-{label}"));
+        let r = arthrocut(&[
+            "build",
+            case.to_str().unwrap(),
+            "--out",
+            ds.to_str().unwrap(),
+        ]);
+        assert!(!r.ok, "{label}: built");
+        for e in expect {
+            assert!(r.stderr.contains(e), "{label}: {e}: {}", r.stderr);
+        }
+        assert!(!r.stderr.contains("panicked"), "{}", r.stderr);
+        assert!(
+            !ds.join("manifest.json").exists(),
+            "{label}: a dataset was written"
+        );
+    }
+}

@@ -181,14 +181,82 @@ pub fn read_streams(case: &Case) -> Result<Streams> {
     );
     let (tracking, tracking_format) = tracking?;
     let (console, robot_mcap) = console?;
-    Ok(Streams {
+    let streams = Streams {
         tracking,
         tracking_format,
         robot: robot?,
         robot_mcap,
         rgbd: rgbd?,
         console,
-    })
+    };
+    check_units(&streams)?;
+    Ok(streams)
+}
+
+/// Nearest a tracked marker can be to an optical tracker, mm: NDI Polaris and Vega measure
+/// from about 0.5 m, so a median distance under this is not millimetres (it is metres).
+pub const MIN_MARKER_DISTANCE_MM: f64 = 50.0;
+/// Largest joint angle a revolute arm reports, rad: UR and Franka joints turn at most ±2π
+/// (±360°); more is a log in degrees.
+pub const MAX_JOINT_RAD: f64 = std::f64::consts::TAU + 0.1;
+
+/// Refuses values no device means: tracker translations in metres (every tool's median
+/// distance to the camera under [`MIN_MARKER_DISTANCE_MM`]) and joint angles in degrees
+/// (any |q| over [`MAX_JOINT_RAD`]). Either would give plausible-looking, wrong samples.
+pub fn check_units(streams: &Streams) -> Result<()> {
+    let mut medians = Vec::new();
+    for tool in &streams.tracking.tools {
+        let mut d: Vec<f64> = tool
+            .translation_mm
+            .iter()
+            .zip(&tool.status)
+            .filter(|(_, s)| **s == super::stream::PoseStatus::Ok)
+            .map(|(t, _)| (t[0] * t[0] + t[1] * t[1] + t[2] * t[2]).sqrt())
+            .filter(|v| v.is_finite())
+            .collect();
+        if d.is_empty() {
+            continue;
+        }
+        let mid = d.len() / 2;
+        d.select_nth_unstable_by(mid, f64::total_cmp);
+        medians.push((tool.name.as_str(), d[mid]));
+    }
+    if !medians.is_empty() && medians.iter().all(|(_, m)| *m < MIN_MARKER_DISTANCE_MM) {
+        let list: Vec<String> = medians.iter().map(|(n, m)| format!("{n} {m:.3}")).collect();
+        return Err(Error::invalid(
+            &streams.tracking.source,
+            format!(
+                "tracked markers lie a median {} from the camera: under {MIN_MARKER_DISTANCE_MM} mm, \
+                 which no optical tracker measures; the translations look like metres, and \
+                 arthrocut reads millimetres (convert the export)",
+                list.join(", ")
+            ),
+        ));
+    }
+    for robot in [&streams.robot, &streams.robot_mcap].into_iter().flatten() {
+        let j = robot.joints().max(1);
+        if let Some((k, q)) = robot
+            .q_rad
+            .iter()
+            .enumerate()
+            .find(|(_, q)| q.abs() > MAX_JOINT_RAD)
+        {
+            let joint = robot
+                .joint_names
+                .get(k % j)
+                .cloned()
+                .unwrap_or_else(|| format!("joint {}", k % j));
+            return Err(Error::at_record(
+                &robot.source,
+                format!("sample {}", k / j),
+                format!(
+                    "{joint} = {q}: beyond ±2π rad, which no revolute arm joint reaches; the log \
+                     looks like degrees, and arthrocut reads radians"
+                ),
+            ));
+        }
+    }
+    Ok(())
 }
 
 impl Streams {

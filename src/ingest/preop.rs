@@ -192,6 +192,39 @@ pub struct PreopOptions {
     pub tolerances: PreopTolerances,
 }
 
+/// Largest voxel magnitude a CT (HU, up to about 3·10⁴ with metal) or an MR (arbitrary units)
+/// holds after rescaling; beyond it the rescale values are wrong (a RescaleSlope of 1e308).
+pub const MAX_VOXEL_MAGNITUDE: f32 = 1e7;
+
+/// Refuses a volume whose rescaled values no scanner writes (infinite, or above
+/// [`MAX_VOXEL_MAGNITUDE`]): every PIT image of it would be garbage. NaN (NIfTI background)
+/// is allowed.
+pub fn check_voxel_range(v: &Volume) -> Result<()> {
+    use rayon::prelude::*;
+    let worst = v
+        .voxels
+        .par_chunks(1 << 16)
+        .map(|c| {
+            c.iter()
+                .filter(|x| !x.is_nan())
+                .fold(0f32, |m, x| m.max(x.abs()))
+        })
+        .reduce(|| 0.0, f32::max);
+    if worst > MAX_VOXEL_MAGNITUDE {
+        let src = v.provenance.sources.first().cloned().unwrap_or_default();
+        return Err(Error::invalid(
+            &src,
+            format!(
+                "{:?} voxel values reach {worst:e} after rescaling, beyond any scanner's range \
+                 ({MAX_VOXEL_MAGNITUDE:e}): check RescaleSlope/RescaleIntercept (DICOM) or \
+                 scl_slope/scl_inter (NIfTI)",
+                v.modality
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// Reads a volume from a DICOM folder or a NIfTI file (by what `src` is).
 pub fn read_volume(src: &Path, dicom: &DicomSeriesReader) -> Result<Volume> {
     if src.is_dir() {
@@ -255,6 +288,7 @@ pub fn read_preop_with(
             if ct.modality == Modality::Unknown {
                 ct.modality = Modality::Ct;
             }
+            check_voxel_range(&ct)?;
             Ok(ct)
         },
         || -> Result<Option<Volume>> {
@@ -265,6 +299,7 @@ pub fn read_preop_with(
             if mr.modality == Modality::Unknown {
                 mr.modality = Modality::Mr;
             }
+            check_voxel_range(&mr)?;
             Ok(Some(mr))
         },
     );

@@ -113,11 +113,12 @@ impl RgbdCalibration {
                 )));
             }
         }
-        if !(self.depth_scale.is_finite() && self.depth_scale > 0.0) {
+        if !(self.depth_scale.is_finite() && (1e-7..=0.1).contains(&self.depth_scale)) {
             return Err(Error::invalid(
                 path,
                 format!(
-                    "depth_scale = {} must be positive (metres per depth unit)",
+                    "depth_scale = {} must lie in [1e-7, 0.1] metres per depth unit (RealSense \
+                     writes 0.001 or 0.00025, Azure Kinect 0.001)",
                     self.depth_scale
                 ),
             ));
