@@ -441,6 +441,15 @@ fn clamp_dicom_lengths(data: &mut [u8]) {
     };
     while at + 8 <= data.len() {
         let group = u16::from_le_bytes([data[at], data[at + 1]]);
+        let element = u16::from_le_bytes([data[at + 2], data[at + 3]]);
+        // Group FFFE has no VR, a 32-bit length follows the tag; an item (FFFE,E000) is
+        // walked into, a delimiter's length is ignored (as the parser does), any other such
+        // element (a damaged tag) is skipped.
+        if group == 0xfffe && matches!(element, 0xe00d | 0xe0dd) {
+            at += 8;
+            continue;
+        }
+        let item = group == 0xfffe && element == 0xe000;
         let (len_at, len) = if group == 0xfffe {
             (
                 at + 4,
@@ -463,7 +472,7 @@ fn clamp_dicom_lengths(data: &mut [u8]) {
             )
         };
         let body = len_at + 4;
-        let sequence_like = group == 0xfffe || data.get(at + 4..at + 6) == Some(b"SQ");
+        let sequence_like = item || (group != 0xfffe && data.get(at + 4..at + 6) == Some(b"SQ"));
         if len == u32::MAX {
             at = body;
             continue;

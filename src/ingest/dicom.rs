@@ -757,6 +757,16 @@ fn decode_frames(path: &Path, frames: Vec<(u32, &mut [f32])>) -> Result<()> {
         record: format!("transfer syntax {ts} ({ts_name})"),
         message: format!("cannot decode the pixel data: {e}"),
     };
+    // dicom-pixeldata builds a 2^BitsStored lookup table and asserts 1 ≤ BitsStored ≤ 32:
+    // a damaged header must be an error, not a panic or a table of gigabytes.
+    let bits = |t: Tag| elem(&obj, t).and_then(|e| e.to_int::<u16>().ok());
+    if let (Some(stored), Some(allocated)) = (bits(tags::BITS_STORED), bits(tags::BITS_ALLOCATED))
+        && (stored == 0 || stored > allocated)
+    {
+        return Err(cannot(&format!(
+            "Bits Stored {stored} is not in 1..=Bits Allocated ({allocated})"
+        )));
+    }
     let data = obj.decode_pixel_data().map_err(|e| cannot(&e))?;
     let opts = ConvertOptions::new().with_modality_lut(ModalityLutOption::Default);
     for (f, out) in frames {
