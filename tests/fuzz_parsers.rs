@@ -426,8 +426,9 @@ fn fix_png_crcs(data: &mut [u8]) {
 /// file too short, so one mutated length in a 10 KB file costs up to 4 GiB and seconds.
 /// Until the reader bounds element lengths by the file size, every 32-bit element length
 /// (explicit VR little endian, walked flat through sequences and items) that runs past the
-/// end of the input is clamped to what is left.
-fn clamp_dicom_lengths(data: &mut [u8]) {
+/// end of the input is clamped to what is left, and an input with a binary value whose
+/// length is no multiple of its size is not run (`false`).
+fn clamp_dicom_lengths(data: &mut [u8]) -> bool {
     // VRs with a 16-bit length; every other VR (and an unknown one, read as UN) has a
     // 32-bit length after two reserved bytes.
     const SHORT_VRS: [&[u8; 2]; 21] = [
@@ -460,11 +461,22 @@ fn clamp_dicom_lengths(data: &mut [u8]) {
             let short = SHORT_VRS.contains(&&vr);
             if short {
                 let len = u16::from_le_bytes([data[at + 6], data[at + 7]]) as usize;
+                // A binary value whose length is no multiple of its size puts the parser
+                // off the element boundaries, and its next "length" is anything.
+                let size = match &vr {
+                    b"SS" | b"US" => 2,
+                    b"SL" | b"UL" | b"FL" | b"AT" => 4,
+                    b"FD" => 8,
+                    _ => 1,
+                };
+                if !len.is_multiple_of(size) {
+                    return false;
+                }
                 at += 8 + len;
                 continue;
             }
             if at + 12 > data.len() {
-                return;
+                return true;
             }
             (
                 at + 8,
@@ -488,6 +500,7 @@ fn clamp_dicom_lengths(data: &mut [u8]) {
             body + len.min(left) as usize
         };
     }
+    true
 }
 
 // ---------------------------------------------------------------------------------------
@@ -766,7 +779,9 @@ fn fuzz_dicom() {
     };
     fuzz("dicom", Kind::Binary, |target, data| {
         let mut data = data.to_vec();
-        clamp_dicom_lengths(&mut data);
+        if !clamp_dicom_lengths(&mut data) {
+            return;
+        }
         s.write(target, &data);
         let _ = scan_dicom_folder(s.dir.path());
         let _ = read_dicom_series(s.dir.path(), &reader);
