@@ -675,7 +675,8 @@ fn finding_07_and_09_only_contract_files_inside_the_case_are_read() {
     assert!(r.ok, "{}{}", r.stdout, r.stderr);
 
     // Inside a named folder, or as a named file: refused, naming it.
-    let probes: [(&str, fn(&std::path::Path)); 4] = [
+    type Probe = (&'static str, fn(&std::path::Path));
+    let probes: [Probe; 4] = [
         ("fifo", |c| {
             std::process::Command::new("mkfifo")
                 .arg(c.join("rgbd/x.fifo"))
@@ -777,14 +778,14 @@ fn finding_10_values_no_device_means_are_refused() {
                     let (body, eol) = line.split_at(line.trim_end_matches(['\r', '\n']).len());
                     let mut cells: Vec<String> = body.split(',').map(String::from).collect();
                     // Each tool block: Port, Frame, Time, Face, State, Q0..Qz, Tx..Tz, …: every
-                    // cell after a "Port" cell by 10..=12 is a translation.
+                    // cell after a "Port" cell by 9..=11 is a translation.
                     let ports: Vec<usize> = (0..cells.len())
                         .filter(|&i| cells[i].starts_with("Port"))
                         .collect();
                     for p in ports {
-                        for k in p + 9..=p + 11 {
-                            if let Ok(v) = cells[k].parse::<f64>() {
-                                cells[k] = format!("{:.6}", v / 1000.0);
+                        for cell in &mut cells[p + 9..=p + 11] {
+                            if let Ok(v) = cell.parse::<f64>() {
+                                *cell = format!("{:.6}", v / 1000.0);
                             }
                         }
                     }

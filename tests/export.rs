@@ -260,7 +260,7 @@ fn validate_detects_corruption_drift_bad_images_and_grammar_invalid_targets() {
     assert!(ok.ok, "{}{}", ok.stdout, ok.stderr);
     assert!(
         ok.stdout.contains(
-            "25 actions and 25 sample targets through the grammar, 32 images decoded, 0 problems"
+            "25 actions and 25 sample targets through the grammar, 107 images decoded, 0 problems"
         ),
         "{}",
         ok.stdout
@@ -340,7 +340,7 @@ fn validate_detects_corruption_drift_bad_images_and_grammar_invalid_targets() {
     let r = validate(&ds);
     assert!(!r.ok);
     assert!(
-        r.stdout.contains("row 3: image does not decode"),
+        r.stdout.contains("row 3: PNG does not decode"),
         "{}",
         r.stdout
     );

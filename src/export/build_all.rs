@@ -546,20 +546,42 @@ pub fn process_cpu_seconds() -> Option<f64> {
 mod tests {
     use super::*;
 
+    fn copy(from: &Path, to: &Path) {
+        std::fs::create_dir_all(to).unwrap();
+        for e in std::fs::read_dir(from).unwrap() {
+            let e = e.unwrap();
+            if e.file_type().unwrap().is_dir() {
+                copy(&e.path(), &to.join(e.file_name()));
+            } else {
+                std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+            }
+        }
+    }
+
     #[test]
-    fn outputs_inside_the_case_folder_are_not_inputs() {
-        let case = tempfile::tempdir().unwrap();
-        std::fs::write(case.path().join("case.toml"), "x").unwrap();
-        std::fs::create_dir(case.path().join("ground_truth")).unwrap();
-        std::fs::write(case.path().join("ground_truth/truth.json"), "{}").unwrap();
-        let dataset = case.path().join("dataset");
+    fn only_the_files_the_contract_names_are_inputs() {
+        let tmp = tempfile::tempdir().unwrap();
+        let case = tmp.path().join("case");
+        copy(
+            &Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/tiny"),
+            &case,
+        );
+        let dataset = case.join("dataset");
         let opts = BuildOptions::default();
-        let before = input_hash(case.path(), &opts, &dataset).unwrap();
+        let before = input_hash(&case, &opts, &dataset).unwrap();
+        // Outputs, ground truth and notes beside the inputs are not inputs.
         std::fs::create_dir_all(dataset.join("shards")).unwrap();
         std::fs::write(dataset.join("shards/a.parquet"), "out").unwrap();
-        assert_eq!(input_hash(case.path(), &opts, &dataset).unwrap(), before);
-        std::fs::write(case.path().join("plan.json"), "{}").unwrap();
-        assert_ne!(input_hash(case.path(), &opts, &dataset).unwrap(), before);
+        std::fs::write(case.join("ground_truth/truth.json"), "{}").unwrap();
+        std::fs::write(case.join("notes.txt"), "seen by nobody").unwrap();
+        assert_eq!(input_hash(&case, &opts, &dataset).unwrap(), before);
+        // A named file and a file inside a named folder are.
+        let plan = std::fs::read(case.join("plan.json")).unwrap();
+        std::fs::write(case.join("plan.json"), [&plan[..], b" "].concat()).unwrap();
+        let after_plan = input_hash(&case, &opts, &dataset).unwrap();
+        assert_ne!(after_plan, before);
+        std::fs::write(case.join("rgbd/extra.txt"), "x").unwrap();
+        assert_ne!(input_hash(&case, &opts, &dataset).unwrap(), after_plan);
     }
 
     #[test]
