@@ -870,3 +870,190 @@ fn finding_10_values_no_device_means_are_refused() {
         );
     }
 }
+
+/// Finding 10, tool roles: with the femur and tibia tool names swapped the blade sat
+/// ±250 mm from its plane, and nothing said so. Now the knee joint, carried through both
+/// markers and registrations, is checked: it moves tens of mm with flexion, hundreds when the
+/// roles are swapped, and the case is flagged (`tool_roles`).
+#[test]
+fn finding_10_swapped_tool_roles_are_flagged() {
+    use arthrocut::export::curation::knee_joint_shift_mm;
+    let tmp = tempdir();
+    let swap = |case: &std::path::Path| {
+        let p = case.join("case.toml");
+        let t = std::fs::read_to_string(&p).unwrap();
+        let line = |role: &str| {
+            t.lines()
+                .find(|l| l.starts_with(&format!("{role} = ")))
+                .unwrap()
+                .to_string()
+        };
+        let (f, b) = (line("femur"), line("tibia"));
+        let t = t
+            .replace(&f, "FEMUR_LINE")
+            .replace(&b, &b.replacen("tibia", "femur", 1))
+            .replace("FEMUR_LINE", &f.replacen("femur", "tibia", 1));
+        std::fs::write(&p, t).unwrap();
+    };
+    for seed in ["1", "2", "3"] {
+        let case = synth_case(tmp.path(), &format!("s{seed}"), "tiny", seed, false);
+        let right = arthrocut::export::build::prepare_case(&case, &mut Default::default()).unwrap();
+        let ok = knee_joint_shift_mm(&right).unwrap();
+        swap(&case);
+        let wrong = arthrocut::export::build::prepare_case(&case, &mut Default::default()).unwrap();
+        let bad = knee_joint_shift_mm(&wrong).unwrap();
+        assert!(
+            ok < 50.0 && bad > 150.0,
+            "seed {seed}: {ok:.1} mm as recorded, {bad:.1} mm swapped"
+        );
+    }
+    // Through the CLI: the flag is printed and recorded.
+    let case = fixture_copy(&tmp.path().join("swapped"), "AC-T", None);
+    swap(&case);
+    let ds = tmp.path().join("ds");
+    let r = arthrocut(&[
+        "build",
+        case.to_str().unwrap(),
+        "--out",
+        ds.to_str().unwrap(),
+    ]);
+    assert!(r.ok, "{}", r.stderr);
+    assert!(r.stdout.contains("QA flag tool_roles"), "{}", r.stdout);
+    let rec = std::fs::read_to_string(ds.join("cases/AC-T.json")).unwrap();
+    assert!(rec.contains("\"tool_roles\""));
+    let r = arthrocut(&[
+        "build",
+        fixture().to_str().unwrap(),
+        "--out",
+        tmp.path().join("ds2").to_str().unwrap(),
+    ]);
+    assert!(r.ok && !r.stdout.contains("tool_roles"), "{}", r.stdout);
+}
+
+/// Finding 10, an empty last DICOM slice: `inspect` warned and `build` said nothing. Now
+/// `build` prints what the imaging readers noticed, and counts it in the case record.
+#[test]
+fn finding_10_imaging_warnings_reach_the_build_output() {
+    let tmp = tempdir();
+    let case = fixture_copy(&tmp.path().join("case"), "AC-E", None);
+    let mut slices: Vec<_> = std::fs::read_dir(case.join("imaging/ct_dicom"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    slices.sort();
+    std::fs::write(slices.last().unwrap(), b"").unwrap();
+    let ds = tmp.path().join("ds");
+    let r = arthrocut(&[
+        "build",
+        case.to_str().unwrap(),
+        "--out",
+        ds.to_str().unwrap(),
+    ]);
+    assert!(r.ok, "{}", r.stderr);
+    assert!(r.stdout.contains("imaging warning: CT:"), "{}", r.stdout);
+    let rec: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ds.join("cases/AC-E.json")).unwrap()).unwrap();
+    assert!(rec["imaging"]["warnings"].as_u64().unwrap() >= 1);
+}
+
+/// Finding 5, DICOM: one changed element length in a 10 KB slice made dicom-object allocate
+/// up to 4 GB (found by tests/fuzz_parsers.rs). Every declared length is now checked against
+/// the file before dicom-object reads it.
+#[test]
+fn finding_05_a_dicom_length_bomb_is_refused_before_it_is_read() {
+    let tmp = tempdir();
+    let case = fixture_copy(&tmp.path().join("case"), "AC-D", None);
+    let slice = case.join("imaging/ct_dicom/IM00002.dcm");
+    let mut b = std::fs::read(&slice).unwrap();
+    let at = b
+        .windows(4)
+        .rposition(|w| w == [0xe0, 0x7f, 0x10, 0x00])
+        .unwrap();
+    b[at + 8..at + 12].copy_from_slice(&0xffff_fff0u32.to_le_bytes());
+    std::fs::write(&slice, &b).unwrap();
+    let ds = tmp.path().join("ds");
+    let (ok, out) = run_python(
+        "peak_rss.py",
+        &[
+            env!("CARGO_BIN_EXE_arthrocut").as_ref(),
+            "build".as_ref(),
+            case.as_os_str(),
+            "--out".as_ref(),
+            ds.as_os_str(),
+        ],
+    );
+    assert!(ok, "{out}");
+    assert!(out.contains("exit 1"), "not refused: {out}");
+    assert!(
+        out.contains("IM00002.dcm")
+            && out.contains("(7FE0,0010)")
+            && out.contains("left in the file"),
+        "{out}"
+    );
+    let peak_kib: u64 = out
+        .lines()
+        .find_map(|l| l.strip_prefix("peak_rss_kib "))
+        .unwrap()
+        .trim()
+        .parse()
+        .unwrap();
+    assert!(peak_kib < 512 << 10, "peak RSS {peak_kib} KiB");
+}
+
+/// Finding 4 for JPEG colour frames: their Exif (camera serial, owner) and comments are
+/// dropped on the way into the dataset, and the frame still decodes to the same pixels.
+#[test]
+fn finding_04_jpeg_colour_frames_lose_their_exif() {
+    let tmp = tempdir();
+    let case = fixture_copy(&tmp.path().join("case"), "AC-J", None);
+    let index = case.join("rgbd/frames.csv");
+    let text = std::fs::read_to_string(&index).unwrap();
+    for p in pngs(&case.join("rgbd/color")) {
+        let img = image::open(&p).unwrap().to_rgb8();
+        let mut jpg = Vec::new();
+        img.write_to(
+            &mut std::io::Cursor::new(&mut jpg),
+            image::ImageFormat::Jpeg,
+        )
+        .unwrap();
+        let exif = b"Exif\0\0serial SN-445566 owner jdoe";
+        let mut tagged = vec![0xFF, 0xD8, 0xFF, 0xE1, 0, (exif.len() + 2) as u8];
+        tagged.extend_from_slice(exif);
+        tagged.extend_from_slice(&jpg[2..]);
+        std::fs::write(p.with_extension("jpg"), tagged).unwrap();
+        std::fs::remove_file(&p).unwrap();
+    }
+    let text = text
+        .lines()
+        .map(|l| {
+            let mut cells: Vec<String> = l.split(',').map(String::from).collect();
+            if cells[3].starts_with("color/") {
+                cells[3] = cells[3].replace(".png", ".jpg");
+            }
+            cells.join(",")
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
+        + "\n";
+    std::fs::write(&index, text).unwrap();
+    let ds = tmp.path().join("ds");
+    let r = arthrocut(&[
+        "build",
+        case.to_str().unwrap(),
+        "--out",
+        ds.to_str().unwrap(),
+    ]);
+    assert!(r.ok, "{}", r.stderr);
+    for (rel, bytes) in snapshot(&ds) {
+        assert!(
+            !bytes.windows(9).any(|w| w == b"SN-445566"),
+            "{rel} holds the camera's Exif"
+        );
+    }
+    assert!(
+        snapshot(&ds).keys().any(|k| k.ends_with(".jpg")),
+        "no JPEG frame shipped"
+    );
+    let r = arthrocut(&["validate", ds.to_str().unwrap()]);
+    assert!(r.ok, "{}{}", r.stdout, r.stderr);
+}

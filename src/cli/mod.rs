@@ -782,6 +782,9 @@ fn build(
         q.commands_outside_grid,
         q.commands_unconverted
     );
+    for w in &r.imaging_warnings {
+        outln!("  imaging warning: {w}");
+    }
     for f in &r.flags {
         let scope = match f.scope {
             crate::export::curation::Scope::Case => "whole case".to_string(),

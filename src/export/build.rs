@@ -268,6 +268,9 @@ pub struct BuildReport {
     pub samples_excluded: usize,
     /// Curation flags (default thresholds), also in the case record.
     pub flags: Vec<super::curation::Flag>,
+    /// What the imaging readers noticed (`CT: …`, `MR: …`): printed by `build`, counted in
+    /// the case record (the text may name files, so it is not written).
+    pub imaging_warnings: Vec<String>,
 }
 
 /// One shard of a case for [`build_case_with`]: how to build its batch and write it.
@@ -779,6 +782,17 @@ pub fn stage_case(case_dir: &Path, dataset: &Path, options: &BuildOptions) -> Re
         }),
     };
     times.export_s = t.elapsed().as_secs_f64();
+    let imaging_warnings: Vec<String> = std::iter::once(("CT", &prepared.preop.ct))
+        .chain(prepared.preop.mr.as_ref().map(|m| ("MR", m)))
+        .flat_map(|(k, v)| {
+            v.provenance
+                .warnings
+                .iter()
+                .map(move |w| format!("{k}: {w}"))
+        })
+        .collect();
+    let mut record = record;
+    record["imaging"] = serde_json::json!({ "warnings": imaging_warnings.len() });
     Ok(StagedCase {
         report: BuildReport {
             case_id: id.clone(),
@@ -790,6 +804,7 @@ pub fn stage_case(case_dir: &Path, dataset: &Path, options: &BuildOptions) -> Re
             packs: packs.len(),
             samples_excluded: cs.excluded.len(),
             flags,
+            imaging_warnings,
         },
         exclusions: exclusions_of(&id, &cs.excluded),
         staging,

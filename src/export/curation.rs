@@ -53,6 +53,11 @@ pub struct CurationConfig {
     pub max_calibration_error_mm: f64,
     /// The same, degrees.
     pub max_calibration_error_deg: f64,
+    /// Largest median shift of the knee joint between the CT and surgery, mm: the tibia
+    /// landmark nearest the femur, carried through both markers and registrations into
+    /// the femur's CT frame, moves only with flexion (tens of mm). Far more means the
+    /// femur and tibia tool names are swapped or a registration belongs to the other bone.
+    pub max_knee_joint_shift_mm: f64,
 }
 
 impl Default for CurationConfig {
@@ -67,6 +72,7 @@ impl Default for CurationConfig {
             max_oor_per_case: 100,
             max_calibration_error_mm: 1.0,
             max_calibration_error_deg: 0.5,
+            max_knee_joint_shift_mm: 100.0,
         }
     }
 }
@@ -99,6 +105,11 @@ max_oor_per_case = 100
 # blade origin, and degrees. Flags the whole case with the measured residual.
 max_calibration_error_mm = 1.0
 max_calibration_error_deg = 0.5
+# Largest median shift of the knee joint between the CT and surgery, mm (the tibia
+# landmark nearest the femur, through both markers and registrations, in the femur's CT
+# frame). Flexion moves it tens of mm; swapped femur/tibia tool names, hundreds. Flags the
+# whole case.
+max_knee_joint_shift_mm = 100.0
 "#;
 
 impl CurationConfig {
@@ -107,6 +118,57 @@ impl CurationConfig {
         let text = std::fs::read_to_string(path).at(path)?;
         toml::from_str(&text).map_err(|e| Error::invalid(path, format!("curation config: {e}")))
     }
+}
+
+/// The median, over the grid steps where both bone markers are valid, of how far the tibia
+/// landmark nearest a femur landmark lies from where the CT has it, in the femur's CT frame:
+/// `femur_from_ct⁻¹ · tracker_from_femur⁻¹ · tracker_from_tibia · tibia_from_ct`. `None`
+/// without landmarks of both bones or without such steps.
+pub fn knee_joint_shift_mm(p: &PreparedCase) -> Option<f64> {
+    let plan = &p.preop.plan;
+    let reg = &p.preop.registration;
+    let femur: Vec<nalgebra::Point3<f64>> = plan
+        .landmarks
+        .values()
+        .filter(|l| l.bone == Bone::Femur)
+        .map(|l| l.position_mm.into())
+        .collect();
+    let joint = plan
+        .landmarks
+        .values()
+        .filter(|l| l.bone == Bone::Tibia)
+        .map(|l| nalgebra::Point3::from(l.position_mm))
+        .min_by(|a, b| {
+            let d = |q: &nalgebra::Point3<f64>| {
+                femur
+                    .iter()
+                    .map(|f| (f - q).norm())
+                    .fold(f64::INFINITY, f64::min)
+            };
+            d(a).total_cmp(&d(b))
+        })?;
+    femur.first()?;
+    let femur_from_ct = reg.femur_marker_from_ct.matrix.to_pose(1e-3).ok()?;
+    let tibia_from_ct = reg.tibia_marker_from_ct.matrix.to_pose(1e-3).ok()?;
+    let tl = &p.aligned.timeline;
+    let n = tl.femur.valid.len();
+    let stride = (n / 2000).max(1);
+    let mut shifts: Vec<f64> = (0..n)
+        .step_by(stride)
+        .filter_map(|k| {
+            let a = tl.femur.pose(k)?;
+            let b = tl.tibia.pose(k)?;
+            let m = femur_from_ct.inverse() * a.inverse() * b * tibia_from_ct;
+            Some((m * joint - joint).norm())
+        })
+        .filter(|d| d.is_finite())
+        .collect();
+    if shifts.is_empty() {
+        return None;
+    }
+    let mid = shifts.len() / 2;
+    shifts.select_nth_unstable_by(mid, f64::total_cmp);
+    Some(shifts[mid])
 }
 
 /// What a flag covers.
@@ -339,6 +401,20 @@ pub fn evaluate(p: &PreparedCase, config: &CurationConfig) -> Vec<Flag> {
             limit * 1e-6,
             "ms",
             &stream,
+        ));
+    }
+
+    // Tool roles: the knee joint through both markers stays a knee joint.
+    if let Some(shift) = knee_joint_shift_mm(p)
+        && shift > config.max_knee_joint_shift_mm
+    {
+        case_flags.push(flag(
+            "tool_roles",
+            Scope::Case,
+            shift,
+            config.max_knee_joint_shift_mm,
+            "mm",
+            "tools.femur / tools.tibia",
         ));
     }
 

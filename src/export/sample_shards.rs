@@ -574,7 +574,7 @@ pub fn frames_batch(p: &PreparedCase, frames: &[u32]) -> Result<(SchemaRef, Reco
             // Checked in full and without identifying chunks (ingest::png_clean).
             let lim = crate::ingest::png_clean::PngLimits::default();
             Ok((
-                crate::ingest::png_clean::read_clean_png(&fr.color, &lim)?.bytes,
+                crate::ingest::png_clean::read_clean_image(&fr.color, &lim)?.bytes,
                 crate::ingest::png_clean::read_clean_png(&fr.depth, &lim)?.bytes,
             ))
         })

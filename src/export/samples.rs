@@ -652,7 +652,7 @@ pub fn write_sample_images(
                     let (index, _) = p.streams.rgbd.as_ref().expect("frames come from the index");
                     let src = &index.frames[*f as usize].color;
                     // Checked in full and without identifying chunks.
-                    frame_bytes = crate::ingest::png_clean::read_clean_png(
+                    frame_bytes = crate::ingest::png_clean::read_clean_image(
                         src,
                         &crate::ingest::png_clean::PngLimits::default(),
                     )?

@@ -284,16 +284,7 @@ fn check_shard(
                 };
                 for i in 0..b.num_rows() {
                     *images += 1;
-                    let bytes = png.value(i);
-                    let problem = if bytes.starts_with(&[0xFF, 0xD8]) {
-                        // A JPEG colour frame: decoded in full.
-                        image::load_from_memory_with_format(bytes, image::ImageFormat::Jpeg)
-                            .err()
-                            .map(|e| format!("JPEG does not decode: {e}"))
-                    } else {
-                        png_problem(bytes)
-                    };
-                    if let Some(m) = problem {
+                    if let Some(m) = image_problem(png.value(i)) {
                         bad!(format!("row {}: {name}: {m}", row + i));
                     }
                 }
@@ -309,7 +300,7 @@ fn check_shard(
             };
             for i in 0..b.num_rows() {
                 *images += 1;
-                if let Some(m) = png_problem(png.value(i)) {
+                if let Some(m) = image_problem(png.value(i)) {
                     bad!(format!("row {}: {m}", row + i));
                     continue;
                 }
@@ -337,15 +328,21 @@ fn check_shard(
     out
 }
 
-/// What is wrong with a PNG the dataset ships, if anything: it must decode in full (chunk
-/// lengths, CRCs, zlib; [`crate::ingest::png_clean`]) and hold no chunk the dataset never
-/// writes (text chunks may carry identifying data).
-fn png_problem(bytes: &[u8]) -> Option<String> {
-    use crate::ingest::png_clean::{PngLimits, clean_png};
-    match clean_png(bytes, &PngLimits::default()) {
-        Err(why) => Some(format!("PNG does not decode: {why}")),
+/// What is wrong with an image the dataset ships, if anything: it must decode in full
+/// (PNG: chunk lengths, CRCs, zlib; JPEG: segments and scans; [`crate::ingest::png_clean`])
+/// and hold nothing the dataset never writes (text chunks, APP segments and comments may
+/// carry identifying data).
+fn image_problem(bytes: &[u8]) -> Option<String> {
+    use crate::ingest::png_clean::{PngLimits, clean_jpeg, clean_png};
+    let (kind, cleaned) = if bytes.starts_with(&[0xFF, 0xD8]) {
+        ("JPEG", clean_jpeg(bytes, &PngLimits::default()))
+    } else {
+        ("PNG", clean_png(bytes, &PngLimits::default()))
+    };
+    match cleaned {
+        Err(why) => Some(format!("{kind} does not decode: {why}")),
         Ok(c) if c.bytes != bytes => Some(format!(
-            "PNG holds chunks the dataset never writes ({})",
+            "{kind} holds data the dataset never writes ({})",
             c.dropped.join(", ")
         )),
         Ok(_) => None,
@@ -471,9 +468,12 @@ fn check_files(dataset: &Path, manifest: &Manifest, r: &mut ValidateReport) {
                 ),
             );
         }
-        if f.path.ends_with(".png") {
+        if [".png", ".jpg", ".jpeg"]
+            .iter()
+            .any(|x| f.path.ends_with(x))
+        {
             r.images += 1;
-            if let Some(m) = png_problem(&bytes) {
+            if let Some(m) = image_problem(&bytes) {
                 bad(&f.path, m);
             }
         }

@@ -11,6 +11,7 @@ pub mod console;
 mod decimal;
 pub mod deid;
 pub mod dicom;
+pub mod dicom_lengths;
 pub mod mcap_robot;
 pub mod ndi;
 pub mod nifti;

@@ -3,6 +3,10 @@
 //! chunks that decide its pixels. Camera software writes serial numbers, user names and
 //! times into text chunks (`tEXt`, `zTXt`, `iTXt`), `tIME` and `eXIf`; an ICC profile
 //! (`iCCP`) carries a free-text name. None of them reaches an output.
+//!
+//! Colour frames may also be JPEG ([`clean_jpeg`]): their APP segments (Exif with the
+//! camera's serial number and owner, XMP, maker notes) and comments are dropped the same way,
+//! and the image is decoded in full.
 
 use std::path::Path;
 
@@ -69,6 +73,128 @@ pub fn read_clean_png(path: &Path, limits: &PngLimits) -> Result<Cleaned> {
     }
     let bytes = std::fs::read(path).at(path)?;
     clean_png(&bytes, limits).map_err(|why| Error::invalid(path, why))
+}
+
+/// [`read_clean_png`] for a PNG, [`clean_jpeg`] for a JPEG (by the file's first bytes): a
+/// colour frame of either format, checked and without identifying data.
+pub fn read_clean_image(path: &Path, limits: &PngLimits) -> Result<Cleaned> {
+    let len = std::fs::metadata(path).at(path)?.len();
+    if len > limits.max_file_bytes {
+        return Err(Error::invalid(
+            path,
+            format!(
+                "image of {len} bytes is over the {} byte limit",
+                limits.max_file_bytes
+            ),
+        ));
+    }
+    let bytes = std::fs::read(path).at(path)?;
+    if bytes.starts_with(&[0xFF, 0xD8]) {
+        clean_jpeg(&bytes, limits)
+    } else {
+        clean_png(&bytes, limits)
+    }
+    .map_err(|why| Error::invalid(path, why))
+}
+
+/// Checks `bytes` as a baseline or progressive JPEG and rewrites it without APP1–APP15
+/// segments and comments (APP0 keeps its JFIF header without a thumbnail, APP14 `Adobe` is
+/// kept: it says how the colours are coded); anything after the end marker is dropped. The
+/// result is decoded in full within `limits.max_decoded_bytes`.
+pub fn clean_jpeg(bytes: &[u8], limits: &PngLimits) -> std::result::Result<Cleaned, String> {
+    if !bytes.starts_with(&[0xFF, 0xD8]) {
+        return Err("not a JPEG (no start-of-image marker)".into());
+    }
+    let mut out = Vec::with_capacity(bytes.len());
+    out.extend_from_slice(&[0xFF, 0xD8]);
+    let mut dropped = Vec::new();
+    let mut pos = 2usize;
+    let mut ended = false;
+    while pos < bytes.len() {
+        if bytes[pos] != 0xFF || pos + 1 >= bytes.len() {
+            return Err(format!("byte {pos}: expected a marker"));
+        }
+        let marker = bytes[pos + 1];
+        match marker {
+            0xFF => {
+                pos += 1; // fill byte
+                continue;
+            }
+            0xD9 => {
+                out.extend_from_slice(&[0xFF, 0xD9]);
+                ended = true;
+                break;
+            }
+            0xD0..=0xD7 | 0x01 => {
+                out.extend_from_slice(&bytes[pos..pos + 2]);
+                pos += 2;
+                continue;
+            }
+            _ => {}
+        }
+        if pos + 4 > bytes.len() {
+            return Err(format!(
+                "byte {pos}: marker FF{marker:02X} without its length (truncated file)"
+            ));
+        }
+        let n = u16::from_be_bytes([bytes[pos + 2], bytes[pos + 3]]) as usize;
+        if n < 2 || pos + 2 + n > bytes.len() {
+            return Err(format!(
+                "byte {pos}: segment FF{marker:02X} declares {n} bytes, {} are left (truncated file)",
+                bytes.len() - pos - 2
+            ));
+        }
+        let seg = &bytes[pos..pos + 2 + n];
+        let body = &seg[4..];
+        match marker {
+            0xE0 if body.starts_with(b"JFIF\0") && body.len() >= 14 => {
+                // JFIF header without its thumbnail.
+                out.extend_from_slice(&[0xFF, 0xE0, 0x00, 0x10]);
+                out.extend_from_slice(&body[..12]);
+                out.extend_from_slice(&[0, 0]);
+                if body.len() > 14 {
+                    dropped.push("APP0 thumbnail".to_string());
+                }
+            }
+            0xEE if body.starts_with(b"Adobe") => out.extend_from_slice(seg),
+            0xE0..=0xEF => dropped.push(format!("APP{}", marker - 0xE0)),
+            0xFE => dropped.push("COM".into()),
+            _ => out.extend_from_slice(seg),
+        }
+        pos += 2 + n;
+        if marker == 0xDA {
+            // Entropy-coded data up to the next marker that is not a stuffed byte or a
+            // restart marker.
+            let start = pos;
+            while pos + 1 < bytes.len()
+                && !(bytes[pos] == 0xFF && !matches!(bytes[pos + 1], 0x00 | 0xD0..=0xD7))
+            {
+                pos += 1;
+            }
+            if pos + 1 >= bytes.len() {
+                return Err(
+                    "scan data runs to the end of the file without an end marker (truncated file)"
+                        .into(),
+                );
+            }
+            out.extend_from_slice(&bytes[start..pos]);
+        }
+    }
+    if !ended {
+        return Err("no end-of-image marker (truncated file)".into());
+    }
+    let mut reader =
+        image::ImageReader::with_format(std::io::Cursor::new(&out), image::ImageFormat::Jpeg);
+    let mut lim = image::Limits::default();
+    lim.max_alloc = Some(limits.max_decoded_bytes as u64);
+    reader.limits(lim);
+    reader
+        .decode()
+        .map_err(|e| format!("JPEG does not decode: {e}"))?;
+    Ok(Cleaned {
+        bytes: out,
+        dropped,
+    })
 }
 
 /// Checks `bytes` as a PNG and rewrites it with only the critical chunks and
@@ -216,6 +342,45 @@ mod tests {
             w.write_image_data(&[7u8; 18]).unwrap();
         }
         v
+    }
+
+    #[test]
+    fn jpeg_app_segments_and_comments_are_dropped_and_damage_is_refused() {
+        let img =
+            image::RgbImage::from_fn(32, 16, |x, y| image::Rgb([x as u8 * 8, y as u8 * 16, 99]));
+        let mut jpg = Vec::new();
+        img.write_to(
+            &mut std::io::Cursor::new(&mut jpg),
+            image::ImageFormat::Jpeg,
+        )
+        .unwrap();
+        // Insert an Exif APP1 and a comment after SOI.
+        let mut tagged = vec![0xFF, 0xD8];
+        let exif = b"Exif\0\0serial 8700449 owner Dr Who";
+        tagged.extend_from_slice(&[0xFF, 0xE1, 0, (exif.len() + 2) as u8]);
+        tagged.extend_from_slice(exif);
+        let com = b"operator jdoe";
+        tagged.extend_from_slice(&[0xFF, 0xFE, 0, (com.len() + 2) as u8]);
+        tagged.extend_from_slice(com);
+        tagged.extend_from_slice(&jpg[2..]);
+        tagged.extend_from_slice(b"trailing");
+        let c = clean_jpeg(&tagged, &PngLimits::default()).unwrap();
+        assert!(c.dropped.contains(&"APP1".to_string()) && c.dropped.contains(&"COM".to_string()));
+        assert!(!c.bytes.windows(6).any(|w| w == b"serial" || w == b"operat"));
+        assert!(c.bytes.ends_with(&[0xFF, 0xD9]));
+        let a = image::load_from_memory(&c.bytes).unwrap().to_rgb8();
+        let b = image::load_from_memory(&jpg).unwrap().to_rgb8();
+        assert_eq!(a, b, "the pixels are unchanged");
+        assert_eq!(
+            clean_jpeg(&c.bytes, &PngLimits::default()).unwrap().bytes,
+            c.bytes
+        );
+        let cut = &c.bytes[..c.bytes.len() / 2];
+        assert!(
+            clean_jpeg(cut, &PngLimits::default())
+                .unwrap_err()
+                .contains("truncated")
+        );
     }
 
     #[test]
