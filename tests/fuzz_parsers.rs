@@ -421,88 +421,6 @@ fn fix_png_crcs(data: &mut [u8]) {
     }
 }
 
-/// Memory-bomb guard for DICOM (not fixed; see the report of issue 18): `dicom-object`
-/// allocates and fills a buffer of an element's declared 32-bit length before it finds the
-/// file too short, so one mutated length in a 10 KB file costs up to 4 GiB and seconds.
-/// Until the reader bounds element lengths by the file size, every 32-bit element length
-/// (explicit VR little endian, walked flat through sequences and items) that runs past the
-/// end of the input is clamped to what is left, and an input with a binary value whose
-/// length is no multiple of its size is not run (`false`).
-fn clamp_dicom_lengths(data: &mut [u8]) -> bool {
-    // VRs with a 16-bit length; every other VR (and an unknown one, read as UN) has a
-    // 32-bit length after two reserved bytes.
-    const SHORT_VRS: [&[u8; 2]; 21] = [
-        b"AE", b"AS", b"AT", b"CS", b"DA", b"DS", b"DT", b"FL", b"FD", b"IS", b"LO", b"LT", b"PN",
-        b"SH", b"SL", b"SS", b"ST", b"TM", b"UI", b"UL", b"US",
-    ];
-    let mut at = if data.get(128..132) == Some(b"DICM") {
-        132
-    } else {
-        0
-    };
-    while at + 8 <= data.len() {
-        let group = u16::from_le_bytes([data[at], data[at + 1]]);
-        let element = u16::from_le_bytes([data[at + 2], data[at + 3]]);
-        // Group FFFE has no VR, a 32-bit length follows the tag; an item (FFFE,E000) is
-        // walked into, a delimiter's length is ignored (as the parser does), any other such
-        // element (a damaged tag) is skipped.
-        if group == 0xfffe && matches!(element, 0xe00d | 0xe0dd) {
-            at += 8;
-            continue;
-        }
-        let item = group == 0xfffe && element == 0xe000;
-        let (len_at, len) = if group == 0xfffe {
-            (
-                at + 4,
-                u32::from_le_bytes(data[at + 4..at + 8].try_into().unwrap()),
-            )
-        } else {
-            let vr = [data[at + 4], data[at + 5]];
-            let short = SHORT_VRS.contains(&&vr);
-            if short {
-                let len = u16::from_le_bytes([data[at + 6], data[at + 7]]) as usize;
-                // A binary value whose length is no multiple of its size puts the parser
-                // off the element boundaries, and its next "length" is anything.
-                let size = match &vr {
-                    b"SS" | b"US" => 2,
-                    b"SL" | b"UL" | b"FL" | b"AT" => 4,
-                    b"FD" => 8,
-                    _ => 1,
-                };
-                if !len.is_multiple_of(size) {
-                    return false;
-                }
-                at += 8 + len;
-                continue;
-            }
-            if at + 12 > data.len() {
-                return true;
-            }
-            (
-                at + 8,
-                u32::from_le_bytes(data[at + 8..at + 12].try_into().unwrap()),
-            )
-        };
-        let body = len_at + 4;
-        let sequence_like = item || (group != 0xfffe && data.get(at + 4..at + 6) == Some(b"SQ"));
-        if len == u32::MAX {
-            at = body;
-            continue;
-        }
-        let left = (data.len() - body) as u32;
-        if len > left {
-            data[len_at..body].copy_from_slice(&left.to_le_bytes());
-        }
-        // Items and sequences are walked into; other values are skipped.
-        at = if sequence_like {
-            body
-        } else {
-            body + len.min(left) as usize
-        };
-    }
-    true
-}
-
 // ---------------------------------------------------------------------------------------
 // The harness
 // ---------------------------------------------------------------------------------------
@@ -629,6 +547,10 @@ fn fuzz_with(
         cur.started_ms.store(0, Ordering::Relaxed);
         if took > slowest.0 {
             slowest = (took, label.clone());
+        }
+        if took > Duration::from_secs(1) {
+            // A slow input (a memory or time bomb): kept for a look, not a failure.
+            save_crash(&format!("slow-{label}"), data);
         }
         if let Err(p) = r {
             let path = save_crash(&label, data);
@@ -778,10 +700,9 @@ fn fuzz_dicom() {
         ..DicomSeriesReader::default()
     };
     fuzz("dicom", Kind::Binary, |target, data| {
-        let mut data = data.to_vec();
-        if !clamp_dicom_lengths(&mut data) {
-            return;
-        }
+        // Raw mutations: the reader checks every element length against the file
+        // (ingest::dicom_lengths) before dicom-object allocates it.
+        let data = data.to_vec();
         s.write(target, &data);
         let _ = scan_dicom_folder(s.dir.path());
         let _ = read_dicom_series(s.dir.path(), &reader);

@@ -239,7 +239,7 @@ fn read_header(path: &Path) -> Result<Option<Vec<SliceHeader>>> {
     if !has_dicm_preamble(path)? {
         return Ok(None);
     }
-    super::dicom_lengths::check_element_lengths(path, true)?;
+    super::dicom_lengths::check_element_lengths(path)?;
     let obj = OpenFileOptions::new()
         .read_until(tags::PIXEL_DATA)
         .open_file(path)
@@ -735,7 +735,7 @@ pub fn read_dicom_series(dir: &Path, reader: &DicomSeriesReader) -> Result<Volum
 
 /// Decodes `frames` of one file into modality values, each into its output slice.
 fn decode_frames(path: &Path, frames: Vec<(u32, &mut [f32])>) -> Result<()> {
-    super::dicom_lengths::check_element_lengths(path, false)?;
+    super::dicom_lengths::check_element_lengths(path)?;
     let obj = OpenFileOptions::new()
         .open_file(path)
         .map_err(|e| Error::invalid(path, format!("not a readable DICOM file: {e}")))?;

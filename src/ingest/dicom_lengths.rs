@@ -7,8 +7,9 @@
 //! The walk follows the parser's own rules: the file meta group in explicit VR little
 //! endian, then the data set in its transfer syntax (implicit or explicit VR, little or big
 //! endian; a deflated data set is not walked). Sequences and items are walked into, other
-//! values skipped with a seek (the scan's walk stops at Pixel Data, as the scan does);
-//! delimiters carry no length. An unknown VR is read as UN (32-bit length), as the parser
+//! values skipped with a seek; delimiters carry no length. The whole file is walked, also
+//! for the header scan (which reads up to Pixel Data): elements nested in sequences may
+//! carry any tag, so no tag order ends the walk early. An unknown VR is read as UN (32-bit length), as the parser
 //! does, and a fixed-size binary value (US, SS, UL, SL, FL, FD, AT) whose length is not a
 //! multiple of its size is refused: the parser loses the element boundaries there.
 
@@ -35,8 +36,9 @@ fn record(g: u16, e: u16) -> String {
 }
 
 /// Checks every element length of the DICOM file at `path` (with its 128-byte preamble and
-/// `DICM`) against the bytes left in the file; `to_pixel_data` stops at Pixel Data.
-pub fn check_element_lengths(path: &Path, to_pixel_data: bool) -> Result<()> {
+/// `DICM`) against the bytes left in the file, at every depth. Values are skipped with a
+/// seek, so walking past Pixel Data costs no read.
+pub fn check_element_lengths(path: &Path) -> Result<()> {
     let file = std::fs::File::open(path).at(path)?;
     let size = file.metadata().at(path)?.len();
     let mut r = BufReader::with_capacity(1 << 14, file);
@@ -128,9 +130,6 @@ pub fn check_element_lengths(path: &Path, to_pixel_data: bool) -> Result<()> {
                 .by_tag(Tag(g, e))
                 .is_some_and(|d| d.vr().relaxed() == dicom_core::VR::SQ),
         };
-        if to_pixel_data && !in_meta && (g, e) >= PIXEL_DATA {
-            return Ok(());
-        }
         if len == UNDEFINED && vr.is_some_and(|v| &v == b"UN") {
             // An implicit-VR sequence inside explicit VR: not walked further (the parser
             // switches encodings there).
@@ -194,8 +193,7 @@ mod tests {
 
     #[test]
     fn a_valid_file_passes_and_an_impossible_length_is_refused() {
-        check_element_lengths(&fixture_slice(), false).unwrap();
-        check_element_lengths(&fixture_slice(), true).unwrap();
+        check_element_lengths(&fixture_slice()).unwrap();
         let mut b = std::fs::read(fixture_slice()).unwrap();
         // The first 32-bit length after the meta group: (0008,0005)'s data set sibling with
         // a long VR, or Pixel Data; make Pixel Data's length huge.
@@ -207,9 +205,12 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let p = d.path().join("x.dcm");
         std::fs::write(&p, &b).unwrap();
-        let e = check_element_lengths(&p, false).unwrap_err().to_string();
+        let e = check_element_lengths(&p).unwrap_err().to_string();
         assert!(e.contains("(7FE0,0010)") && e.contains("only"), "{e}");
-        // The scan stops before Pixel Data.
-        check_element_lengths(&p, true).unwrap();
+        // Inside a sequence item, a tag after Pixel Data's is checked too.
+        let slow = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fuzz_corpus/dicom/slow-nested-tag--IM00002.dcm");
+        let e = check_element_lengths(&slow).unwrap_err().to_string();
+        assert!(e.contains("(FF00,FFFF)"), "{e}");
     }
 }

@@ -167,7 +167,7 @@ pub fn clean_jpeg(bytes: &[u8], limits: &PngLimits) -> std::result::Result<Clean
             // restart marker.
             let start = pos;
             while pos + 1 < bytes.len()
-                && !(bytes[pos] == 0xFF && !matches!(bytes[pos + 1], 0x00 | 0xD0..=0xD7))
+                && (bytes[pos] != 0xFF || matches!(bytes[pos + 1], 0x00 | 0xD0..=0xD7))
             {
                 pos += 1;
             }
