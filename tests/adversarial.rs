@@ -632,6 +632,23 @@ fn finding_05_bombs_are_refused_before_they_are_read() {
         // The documented bound is 2 GiB; a refusal before the bulk read stays far below.
         assert!(peak_kib < 512 << 10, "{file}: peak RSS {peak_kib} KiB");
     }
+    // The limits are configuration: lower ones refuse the plain fixture, naming the file.
+    for (flag, value, what) in [
+        ("--max-voxels", "1000", "voxels"),
+        ("--max-image-file-bytes", "100", "limit"),
+    ] {
+        let ds = tmp.path().join(format!("ds-limit{flag}"));
+        let r = arthrocut(&[
+            "build",
+            fixture().to_str().unwrap(),
+            "--out",
+            ds.to_str().unwrap(),
+            flag,
+            value,
+        ]);
+        assert!(!r.ok && r.stderr.contains(what), "{flag}: {}", r.stderr);
+        assert!(!ds.join("manifest.json").exists());
+    }
 }
 
 /// Findings 7 and 9: a FIFO, a link to /dev/zero, a link loop or a link to /usr in the case
@@ -869,6 +886,34 @@ fn finding_10_values_no_device_means_are_refused() {
             "{label}: a dataset was written"
         );
     }
+}
+
+/// Finding 10, a DICOM RescaleSlope of 1e308 (written by pydicom): every PIT image was
+/// garbage. The rescaled volume is now refused, naming the series and the attribute.
+#[test]
+fn finding_10_a_dicom_rescale_slope_no_scanner_writes_is_refused() {
+    let tmp = tempdir();
+    let case = fixture_copy(&tmp.path().join("case"), "AC-R", None);
+    let dir = case.join("imaging/ct_dicom");
+    let (ok, out) = run_python(
+        "set_dicom_tag.py",
+        &[dir.as_os_str(), "RescaleSlope".as_ref(), "1e308".as_ref()],
+    );
+    assert!(ok, "{out}");
+    let ds = tmp.path().join("ds");
+    let r = arthrocut(&[
+        "build",
+        case.to_str().unwrap(),
+        "--out",
+        ds.to_str().unwrap(),
+    ]);
+    assert!(!r.ok, "built");
+    assert!(
+        r.stderr.contains("ct_dicom") && r.stderr.contains("RescaleSlope"),
+        "{}",
+        r.stderr
+    );
+    assert!(!ds.join("manifest.json").exists());
 }
 
 /// Finding 10, tool roles: with the femur and tibia tool names swapped the blade sat

@@ -674,6 +674,13 @@ pub struct DatasetArgs {
     /// header declaring more is refused before any voxel is read.
     #[arg(long, default_value_t = 1 << 28)]
     max_voxels: u64,
+    /// Largest image file copied into the dataset (colour and depth frames), bytes
+    /// (default 64 MiB): a larger one is refused before it is read.
+    #[arg(long, default_value_t = 64 << 20)]
+    max_image_file_bytes: u64,
+    /// Largest decoded image copied into the dataset, bytes (default 256 MiB).
+    #[arg(long, default_value_t = 256 << 20)]
+    max_image_decoded_bytes: usize,
 }
 
 impl DatasetArgs {
@@ -707,6 +714,10 @@ impl DatasetArgs {
             self.public_subject_hash,
         )?;
         o.volume_limits.max_voxels = self.max_voxels;
+        o.image_limits = crate::ingest::png_clean::PngLimits {
+            max_file_bytes: self.max_image_file_bytes,
+            max_decoded_bytes: self.max_image_decoded_bytes,
+        };
         o.exclude_failing = self.exclude_failing;
         o.accept_uncertain_clocks = self.accept_uncertain_clocks;
         if let Some(c) = &self.curation {

@@ -468,6 +468,9 @@ pub struct BuildOptions {
     pub accept_uncertain_clocks: bool,
     /// Largest CT or MR read (`--max-voxels`).
     pub volume_limits: crate::ingest::volume::VolumeLimits,
+    /// Largest image copied into the dataset (`--max-image-file-bytes`,
+    /// `--max-image-decoded-bytes`).
+    pub image_limits: crate::ingest::png_clean::PngLimits,
 }
 
 impl Default for BuildOptions {
@@ -483,6 +486,7 @@ impl Default for BuildOptions {
             merge_stats: true,
             accept_uncertain_clocks: false,
             volume_limits: Default::default(),
+            image_limits: Default::default(),
         }
     }
 }
@@ -702,7 +706,7 @@ pub fn stage_case(case_dir: &Path, dataset: &Path, options: &BuildOptions) -> Re
             meta: sample_meta(&frames_spec),
             opts: grouped(16),
             sketch: false,
-            batch: Box::new(|| ss::frames_batch(&prepared, &frames)),
+            batch: Box::new(|| ss::frames_batch(&prepared, &frames, &options.image_limits)),
         },
     ];
     use rayon::prelude::*;
@@ -730,7 +734,13 @@ pub fn stage_case(case_dir: &Path, dataset: &Path, options: &BuildOptions) -> Re
         shards.push(e);
     }
     let mut files = Vec::new();
-    files.extend(write_sample_images(stage, &id, &prepared, &cs.samples)?);
+    files.extend(write_sample_images(
+        stage,
+        &id,
+        &prepared,
+        &cs.samples,
+        &options.image_limits,
+    )?);
     let exports =
         super::trainer::write_trainer_exports(stage, &prepared, split, &cs, &options.template)?;
     for rel in [&exports.qwen_vl, &exports.messages, &exports.llamafactory] {

@@ -553,7 +553,11 @@ pub fn sample_frames(cs: &CaseSamples) -> Vec<u32> {
 }
 
 /// The `frames` rows: every frame a sample carries, with its recorded bytes.
-pub fn frames_batch(p: &PreparedCase, frames: &[u32]) -> Result<(SchemaRef, RecordBatch)> {
+pub fn frames_batch(
+    p: &PreparedCase,
+    frames: &[u32],
+    lim: &crate::ingest::png_clean::PngLimits,
+) -> Result<(SchemaRef, RecordBatch)> {
     let id = &p.case.manifest.case_id;
     let (index, report) = match &p.streams.rgbd {
         Some(x) => x,
@@ -572,10 +576,9 @@ pub fn frames_batch(p: &PreparedCase, frames: &[u32]) -> Result<(SchemaRef, Reco
         .map(|&k| {
             let fr = &index.frames[k as usize];
             // Checked in full and without identifying chunks (ingest::png_clean).
-            let lim = crate::ingest::png_clean::PngLimits::default();
             Ok((
-                crate::ingest::png_clean::read_clean_image(&fr.color, &lim)?.bytes,
-                crate::ingest::png_clean::read_clean_png(&fr.depth, &lim)?.bytes,
+                crate::ingest::png_clean::read_clean_image(&fr.color, lim)?.bytes,
+                crate::ingest::png_clean::read_clean_png(&fr.depth, lim)?.bytes,
             ))
         })
         .collect::<Result<_>>()?;

@@ -630,6 +630,7 @@ pub fn write_sample_images(
     case_id: &str,
     p: &PreparedCase,
     samples: &[Sample],
+    limits: &crate::ingest::png_clean::PngLimits,
 ) -> Result<Vec<super::build::FileEntry>> {
     let mut wanted: BTreeMap<String, &SampleImage> = BTreeMap::new();
     for s in samples {
@@ -652,11 +653,7 @@ pub fn write_sample_images(
                     let (index, _) = p.streams.rgbd.as_ref().expect("frames come from the index");
                     let src = &index.frames[*f as usize].color;
                     // Checked in full and without identifying chunks.
-                    frame_bytes = crate::ingest::png_clean::read_clean_image(
-                        src,
-                        &crate::ingest::png_clean::PngLimits::default(),
-                    )?
-                    .bytes;
+                    frame_bytes = crate::ingest::png_clean::read_clean_image(src, limits)?.bytes;
                     &frame_bytes
                 }
             };
