@@ -160,3 +160,91 @@ fn rtde_csv_and_mcap_give_the_same_robot_samples() {
     assert!(dp <= 5.1e-5, "{dp}");
     assert!(drot < 1e-6, "{drot}");
 }
+
+/// Issue 19, finding 8: `/tf` whose messages carry one transform each, of two child frames,
+/// and no `tcp_frame`: the error named a duplicate stamp. Now it names the child frames and
+/// the setting that chooses; with `tcp_frame` set the bag reads exactly.
+#[test]
+fn tf_with_several_child_frames_names_them_and_the_setting() {
+    let tmp = tempdir();
+    let want = write_bag(tmp.path(), "tf-split");
+    let bag = tmp.path().join("bag/bag.mcap");
+    let topics = |frame: Option<&str>| McapTopics {
+        joint_states: "/joint_states".into(),
+        tcp_pose: "/tf".into(),
+        tcp_frame: frame.map(str::to_string),
+    };
+    let e = McapRobotReader::new(topics(None))
+        .read_with_report(&bag)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("base, tool0") && e.contains("tcp_frame") && !e.contains("duplicate stamp"),
+        "{e}"
+    );
+    let (got, _) = McapRobotReader::new(topics(Some("tool0")))
+        .read_with_report(&bag)
+        .unwrap();
+    assert_eq!(got.t_dev_ns, want.t_ns);
+}
+
+fn fixture_topics() -> McapTopics {
+    McapTopics {
+        joint_states: "/joint_states".into(),
+        tcp_pose: "/tcp_pose".into(),
+        tcp_frame: None,
+    }
+}
+
+/// Issue 19, finding 6: MCAP with lz4 chunks (valid MCAP: writers offer lz4 and zstd) was
+/// refused. The fixture's recording rewritten by the independent `mcap` writer with lz4
+/// chunks reads to the same samples, bit for bit.
+#[test]
+fn lz4_chunks_from_an_independent_writer_read_like_zstd_ones() {
+    let tmp = tempdir();
+    let src = fixture().join("robot/robot.mcap");
+    let dst = tmp.path().join("lz4.mcap");
+    let (ok, out) = run_python(
+        "recompress_mcap.py",
+        &[src.as_os_str(), dst.as_os_str(), "lz4".as_ref()],
+    );
+    assert!(ok, "{out}");
+    // The chunks really are lz4.
+    let bytes = std::fs::read(&dst).unwrap();
+    let mut compressions = std::collections::BTreeSet::new();
+    for r in mcap::read::LinearReader::new(&bytes).unwrap() {
+        if let mcap::records::Record::Chunk { header, .. } = r.unwrap() {
+            compressions.insert(header.compression);
+        }
+    }
+    assert_eq!(compressions, ["lz4".to_string()].into());
+    let reader = McapRobotReader::new(fixture_topics());
+    let (a, _) = reader.read_with_report(&src).unwrap();
+    let (b, _) = reader.read_with_report(&dst).unwrap();
+    assert_eq!(a.t_dev_ns, b.t_dev_ns);
+    same_bits("q", &b.q_rad, &a.q_rad);
+    same_bits("tau", &b.tau_nm, &a.tau_nm);
+    assert_eq!(a.tcp_translation_mm, b.tcp_translation_mm);
+}
+
+/// Issue 19, finding 6: compressed message payloads gave "unknown CDR encapsulation 28 b5".
+/// Those bytes are the zstd magic, and the message now says so.
+#[test]
+fn compressed_message_payloads_are_named() {
+    let tmp = tempdir();
+    let dst = tmp.path().join("payloads.mcap");
+    let src = fixture().join("robot/robot.mcap");
+    let (ok, out) = run_python(
+        "recompress_mcap.py",
+        &[src.as_os_str(), dst.as_os_str(), "zstd-payloads".as_ref()],
+    );
+    assert!(ok, "{out}");
+    let e = McapRobotReader::new(fixture_topics())
+        .read_with_report(&dst)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("zstd-compressed") && e.contains("payloads.mcap"),
+        "{e}"
+    );
+}

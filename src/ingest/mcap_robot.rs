@@ -177,6 +177,8 @@ struct Joints {
 /// TCP samples in file order.
 #[derive(Default)]
 struct Tcp {
+    /// Child frames of the TF transforms seen while no `tcp_frame` is set.
+    tf_children: std::collections::BTreeSet<String>,
     stamp: Vec<i64>,
     log_time: Vec<u64>,
     seq: Vec<u32>,
@@ -245,9 +247,21 @@ impl ChunkBuffer {
                     .map_err(|e| format!("corrupt MCAP: zstd chunk does not decompress: {e}"))?;
                 &self.out
             }
+            "lz4" => {
+                // The LZ4 frame format (what MCAP writers produce), read at most one byte
+                // past the declared size so a longer chunk is caught below.
+                use std::io::Read as _;
+                self.out.clear();
+                self.out.reserve(size);
+                lz4_flex::frame::FrameDecoder::new(data)
+                    .take(size as u64 + 1)
+                    .read_to_end(&mut self.out)
+                    .map_err(|e| format!("corrupt MCAP: lz4 chunk does not decompress: {e}"))?;
+                &self.out
+            }
             c => {
                 return Err(format!(
-                    "chunk compression `{c}` is not supported (this build reads zstd and \
+                    "chunk compression `{c}` is not supported (this build reads zstd, lz4 and \
                      uncompressed chunks)"
                 ));
             }
@@ -295,8 +309,8 @@ impl<'r> State<'r> {
                 "the file ends in the middle of a record (truncated MCAP)".to_string()
             }
             mcap::McapError::UnsupportedCompression(c) => format!(
-                "chunk compression `{c}` is not supported (this build reads zstd and \
-                 uncompressed chunks; lz4 needs the mcap crate's `lz4` feature)"
+                "chunk compression `{c}` is not supported (this build reads zstd, lz4 and \
+                 uncompressed chunks)"
             ),
             other => format!("corrupt MCAP: {other}"),
         };
@@ -633,6 +647,24 @@ impl<'r> State<'r> {
         Ok(())
     }
 
+    /// Without a `tcp_frame`, the TF transforms must all be of one child frame: more than
+    /// one is an error that names them and the setting that chooses.
+    fn tf_child(&mut self, child: &str) -> std::result::Result<(), String> {
+        let seen = &mut self.tcp.tf_children;
+        if !seen.contains(child) {
+            seen.insert(child.to_string());
+        }
+        if seen.len() > 1 {
+            let list: Vec<&str> = seen.iter().map(String::as_str).collect();
+            return Err(format!(
+                "transforms of several child frames ({}): set the TCP's with `tcp_frame` in \
+                 case.toml's [mcap] table",
+                list.join(", ")
+            ));
+        }
+        Ok(())
+    }
+
     fn tcp_sample(
         &mut self,
         kind: TcpKind,
@@ -654,6 +686,9 @@ impl<'r> State<'r> {
                 c.string()?;
                 let child = c.string()?;
                 let v = c.f64x7()?;
+                if want.is_none() {
+                    self.tf_child(child)?;
+                }
                 want.is_none_or(|w| w == child).then_some((stamp, v))
             }
             TcpKind::TfMessage => {
@@ -670,6 +705,9 @@ impl<'r> State<'r> {
                     c.string()?;
                     let child = c.string()?;
                     let v = c.f64x7()?;
+                    if want.is_none() {
+                        self.tf_child(child)?;
+                    }
                     if want.is_none_or(|w| w == child) {
                         if hit.is_some() {
                             return Err(format!("two transforms of child frame {child:?}"));
@@ -951,6 +989,22 @@ impl<'a> Cdr<'a> {
                 return Err(format!(
                     "XCDR2 encapsulation 0x00{k:02x} is not supported (XCDR1 only)"
                 ));
+            }
+            [0x28, 0xb5, 0x2f, 0xfd, ..] => {
+                return Err(
+                    "the payload is zstd-compressed (magic 28 b5 2f fd), not CDR: the \
+                            recorder compressed each message; record with chunk compression \
+                            instead, or decompress the payloads first"
+                        .into(),
+                );
+            }
+            [0x04, 0x22, 0x4d, 0x18, ..] => {
+                return Err(
+                    "the payload is lz4-compressed (frame magic 04 22 4d 18), not CDR: \
+                            the recorder compressed each message; record with chunk \
+                            compression instead, or decompress the payloads first"
+                        .into(),
+                );
             }
             [a, b, _, _, ..] => {
                 return Err(format!("unknown CDR encapsulation {a:02x} {b:02x}"));

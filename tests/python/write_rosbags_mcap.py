@@ -5,6 +5,8 @@ no code with.
 usage: write_rosbags_mcap.py OUT_DIR VARIANT
   VARIANT  tf    — /joint_states (sensor_msgs/msg/JointState) + /tf (tf2_msgs/msg/TFMessage,
                    two transforms per message: world→base and base→tool0)
+           tf-split — the same transforms, one per TFMessage (as tf broadcasters publish
+                   them): /tf then carries two child frames, message by message
            pose  — /joint_states + /tcp_pose (geometry_msgs/msg/PoseStamped)
 
 OUT_DIR/bag/bag.mcap is the recording (rosbags writes the rosbag2 folder with metadata.yaml),
@@ -32,7 +34,7 @@ FIRST_STAMP_NS = 1_733_000_123_456_789  # a ROS wall-clock stamp, deliberately n
 def main() -> None:
     out = Path(sys.argv[1])
     variant = sys.argv[2]
-    if variant not in ("tf", "pose"):
+    if variant not in ("tf", "tf-split", "pose"):
         sys.exit(f"unknown variant {variant!r}")
     ts = get_typestore(Stores.ROS2_HUMBLE)
     T = ts.types
@@ -54,8 +56,9 @@ def main() -> None:
     bag = out / "bag"
     with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as w:
         js = w.add_connection("/joint_states", JointState.__msgtype__, typestore=ts)
-        tcp_topic = "/tf" if variant == "tf" else "/tcp_pose"
-        tcp_type = TFMessage.__msgtype__ if variant == "tf" else PoseStamped.__msgtype__
+        tf = variant.startswith("tf")
+        tcp_topic = "/tf" if tf else "/tcp_pose"
+        tcp_type = TFMessage.__msgtype__ if tf else PoseStamped.__msgtype__
         tcp = w.add_connection(tcp_topic, tcp_type, typestore=ts)
         for k in range(SAMPLES):
             t = FIRST_STAMP_NS + k * PERIOD_NS
@@ -79,7 +82,7 @@ def main() -> None:
             axis /= np.linalg.norm(axis)
             wxyz = [math.cos(half), *(math.sin(half) * axis)]
             rot = Quaternion(x=wxyz[1], y=wxyz[2], z=wxyz[3], w=wxyz[0])
-            if variant == "tf":
+            if tf:
                 world = TransformStamped(
                     header=Header(stamp=stamp, frame_id="world"), child_frame_id="base",
                     transform=Transform(translation=Vector3(x=1.0, y=2.0, z=0.0),
@@ -88,7 +91,12 @@ def main() -> None:
                     header=Header(stamp=stamp, frame_id="base"), child_frame_id="tool0",
                     transform=Transform(translation=Vector3(x=pos_m[0], y=pos_m[1], z=pos_m[2]),
                                         rotation=rot))
-                tcp_msg = TFMessage(transforms=[world, tool])
+                if variant == "tf-split":
+                    w.write(tcp, log + 40_000,
+                            ts.serialize_cdr(TFMessage(transforms=[world]), tcp_type))
+                    tcp_msg = TFMessage(transforms=[tool])
+                else:
+                    tcp_msg = TFMessage(transforms=[world, tool])
             else:
                 tcp_msg = PoseStamped(
                     header=Header(stamp=stamp, frame_id="base"),
