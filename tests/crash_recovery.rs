@@ -95,7 +95,8 @@ fn kill_9_at_random_points_then_validate_and_rerun() {
     );
 }
 
-/// A refusal at each stage (ingest, align, export, commit) leaves every byte as it was.
+/// A refusal at each stage (ingest, align, tokenize, export, commit) leaves every byte as it
+/// was.
 #[test]
 fn a_refusal_at_every_stage_leaves_the_dataset_as_it_was() {
     let tmp = tempdir();
@@ -107,7 +108,7 @@ fn a_refusal_at_every_stage_leaves_the_dataset_as_it_was() {
     assert!(r.ok, "{}", r.stderr);
     let before = snapshot(&ds);
     type Breaker = fn(&Path);
-    let stages: [(&str, Breaker, &[&str], &str); 4] = [
+    let stages: [(&str, Breaker, &[&str], &str); 5] = [
         (
             "ingest",
             |c| std::fs::write(c.join("plan.json"), b"{\"format_version\": 1,").unwrap(),
@@ -127,6 +128,22 @@ fn a_refusal_at_every_stage_leaves_the_dataset_as_it_was() {
             },
             &[],
             "max_uncertainty_ms",
+        ),
+        (
+            "tokenize",
+            |c| {
+                // The PIT's reference point: without it no position can be tokenized.
+                let p = c.join("plan.json");
+                let mut v: serde_json::Value =
+                    serde_json::from_slice(&std::fs::read(&p).unwrap()).unwrap();
+                v["landmarks"]
+                    .as_object_mut()
+                    .unwrap()
+                    .remove("knee_centre");
+                std::fs::write(&p, serde_json::to_vec_pretty(&v).unwrap()).unwrap();
+            },
+            &[],
+            "knee_centre",
         ),
         (
             "export",
