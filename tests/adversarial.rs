@@ -444,8 +444,13 @@ fn finding_14_leftovers_are_swept_and_a_damaged_manifest_is_repaired() {
         b"half",
     )
     .unwrap();
-    std::fs::create_dir_all(ds.join(format!(".staging/{dead}-0-AC-A/shards"))).unwrap();
-    std::fs::write(ds.join(format!(".staging/{dead}-0-AC-A/shards/x")), b"half").unwrap();
+    let host = arthrocut::export::commit::host_tag();
+    std::fs::create_dir_all(ds.join(format!(".staging/{host}-{dead}-0-AC-A/shards"))).unwrap();
+    std::fs::write(
+        ds.join(format!(".staging/{host}-{dead}-0-AC-A/shards/x")),
+        b"half",
+    )
+    .unwrap();
     let r = arthrocut(&["build-all", r_, "--out", d]);
     assert!(
         r.ok && r.stdout.contains("skipped"),

@@ -740,7 +740,7 @@ fn build(
     use crate::export::build_all::{CaseBuild, build_or_skip};
     let t = Instant::now();
     if dataset.exists() {
-        crate::export::build::sweep_temporaries(dataset)?;
+        crate::export::build::complete_interrupted(dataset)?;
     }
     let spinner = build_all::progress(None);
     let stage = |s: &'static str| spinner.set_message(format!("{}: {s}", case.display()));

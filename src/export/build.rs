@@ -536,7 +536,7 @@ pub fn build_case_with(
     options: &BuildOptions,
 ) -> Result<BuildReport> {
     if dataset.exists() {
-        sweep_temporaries(dataset)?;
+        complete_interrupted(dataset)?;
     }
     stage_case(case_dir, dataset, options)?.commit(dataset, options, &CommitOptions::default())
 }
@@ -1030,9 +1030,11 @@ fn lock_dataset(dataset: &Path) -> Result<std::fs::File> {
 }
 
 /// Completes, under the lock, what a killed build left in `dataset`: commits whose journal
-/// was written, and staging folders of dead processes ([`super::commit::recover`]).
+/// was written, staging folders of dead processes ([`super::commit::recover`]) and their
+/// temporary files ([`sweep_temporaries`]; under the lock no commit is writing one).
 pub fn complete_interrupted(dataset: &Path) -> Result<()> {
-    lock_dataset(dataset).map(drop)
+    let _lock = lock_dataset(dataset)?;
+    sweep_temporaries(dataset).map(drop)
 }
 
 /// The manifest to update: an empty one when there is none; a damaged one is refused, or

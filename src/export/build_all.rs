@@ -405,7 +405,6 @@ pub fn build_all(
     // What a killed run left: its temporary files and staging folders (also when every
     // case turns out up to date).
     if dataset.exists() {
-        super::build::sweep_temporaries(dataset)?;
         super::build::complete_interrupted(dataset)?;
     }
     let pool = rayon::ThreadPoolBuilder::new()

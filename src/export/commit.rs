@@ -1,7 +1,7 @@
 //! Dataset writes as transactions (`docs/reliability.md`).
 //!
-//! A case is built into its own staging folder, `DATASET/.staging/<pid>-<seq>-<case_id>/`,
-//! laid out like the dataset, while the dataset is untouched. The commit then runs under the
+//! A case is built into its own staging folder,
+//! `DATASET/.staging/<host>-<pid>-<seq>-<case_id>/` ([`host_tag`]), laid out like the dataset, while the dataset is untouched. The commit then runs under the
 //! manifest lock:
 //!
 //! 1. every check (settings, splits, the case's source, folders that are symbolic links)
@@ -35,6 +35,22 @@ pub const JOURNAL: &str = "COMMIT.json";
 
 static NEXT_STAGING: AtomicU64 = AtomicU64::new(0);
 
+/// This machine's tag in staging folder names: 8 hex digits of a hash of its host name. On a
+/// shared file system (`build-all --shard` tasks on several machines), a staging folder is
+/// only ever taken for a dead process's by the machine that made it.
+pub fn host_tag() -> &'static str {
+    static TAG: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    TAG.get_or_init(|| {
+        let name = std::fs::read_to_string("/proc/sys/kernel/hostname")
+            .or_else(|_| std::fs::read_to_string("/etc/hostname"))
+            .ok()
+            .or_else(|| std::env::var("COMPUTERNAME").ok())
+            .or_else(|| std::env::var("HOSTNAME").ok())
+            .unwrap_or_default();
+        blake3::hash(name.trim().as_bytes()).to_hex()[..8].to_string()
+    })
+}
+
 /// A staging folder; removed when dropped unless committed.
 #[derive(Debug)]
 pub struct Staging {
@@ -50,7 +66,11 @@ impl Staging {
         check_real_dir(dataset, Path::new(STAGING_DIR))?;
         std::fs::create_dir_all(&parent).at(&parent)?;
         let seq = NEXT_STAGING.fetch_add(1, Ordering::Relaxed);
-        let root = parent.join(format!("{}-{seq}-{case_id}", std::process::id()));
+        let root = parent.join(format!(
+            "{}-{}-{seq}-{case_id}",
+            host_tag(),
+            std::process::id()
+        ));
         if root.exists() {
             std::fs::remove_dir_all(&root).at(&root)?;
         }
@@ -217,26 +237,30 @@ fn process_runs(pid: u32) -> bool {
     !Path::new("/proc/self").exists() || Path::new("/proc").join(pid.to_string()).exists()
 }
 
-/// Completes the commits that killed builds left (their journals) and removes the staging
-/// folders of dead processes; the caller holds the manifest lock. Returns how many commits
-/// were completed.
+/// Completes the commits that killed builds left (their journals: a commit runs under the
+/// lock the caller now holds, so a journal is always a dead committer's, from any machine)
+/// and removes the staging folders of this machine's dead processes (another machine's are
+/// never touched). Returns how many commits were completed.
 pub fn recover(dataset: &Path) -> Result<usize> {
     let parent = dataset.join(STAGING_DIR);
     let Ok(entries) = std::fs::read_dir(&parent) else {
         return Ok(0);
     };
     let mut completed = 0;
-    let mut folders: Vec<(PathBuf, Option<u32>)> = Vec::new();
+    let mut folders: Vec<(PathBuf, bool)> = Vec::new();
     for e in entries.flatten() {
         if !e.file_type().is_ok_and(|t| t.is_dir()) {
             continue;
         }
         let name = e.file_name().to_string_lossy().into_owned();
-        let pid = name.split('-').next().and_then(|p| p.parse::<u32>().ok());
-        folders.push((e.path(), pid));
+        let mut parts = name.split('-');
+        let ours = parts.next() == Some(host_tag());
+        let pid = parts.next().and_then(|p| p.parse::<u32>().ok());
+        let dead = ours && pid.is_some_and(|p| !process_runs(p));
+        folders.push((e.path(), dead));
     }
     folders.sort();
-    for (dir, pid) in folders {
+    for (dir, dead) in folders {
         let journal_path = dir.join(JOURNAL);
         if journal_path.is_file() {
             let text = std::fs::read_to_string(&journal_path).at(&journal_path)?;
@@ -244,7 +268,7 @@ pub fn recover(dataset: &Path) -> Result<usize> {
                 .map_err(|e| Error::at_line(&journal_path, e.line() as u64, e.to_string()))?;
             roll_forward(dataset, &dir, &journal)?;
             completed += 1;
-        } else if pid.is_none_or(|p| !process_runs(p)) {
+        } else if dead {
             std::fs::remove_dir_all(&dir).at(&dir)?;
         }
     }
@@ -261,7 +285,10 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         std::fs::create_dir_all(d.path().join("shards/t")).unwrap();
         std::fs::write(d.path().join("shards/t/old.parquet"), b"old").unwrap();
-        let dead = d.path().join(STAGING_DIR).join("4000000-0-C1");
+        let dead = d
+            .path()
+            .join(STAGING_DIR)
+            .join(format!("{}-4000000-0-C1", host_tag()));
         std::fs::create_dir_all(dead.join("shards/t")).unwrap();
         std::fs::write(dead.join("shards/t/new.parquet"), b"new").unwrap();
         let mut m = Manifest::empty();
@@ -272,9 +299,15 @@ mod tests {
             manifest: m.clone(),
         };
         std::fs::write(dead.join(JOURNAL), serde_json::to_vec(&journal).unwrap()).unwrap();
-        // A staging folder of a dead process without a journal is only removed.
-        let unfinished = d.path().join(STAGING_DIR).join("4000001-0-C2");
+        // A staging folder of a dead process without a journal is only removed; one made on
+        // another machine is left alone.
+        let unfinished = d
+            .path()
+            .join(STAGING_DIR)
+            .join(format!("{}-4000001-0-C2", host_tag()));
         std::fs::create_dir_all(&unfinished).unwrap();
+        let elsewhere = d.path().join(STAGING_DIR).join("0badc0de-4000002-0-C3");
+        std::fs::create_dir_all(&elsewhere).unwrap();
         assert_eq!(recover(d.path()).unwrap(), 1);
         assert_eq!(
             std::fs::read(d.path().join("shards/t/new.parquet")).unwrap(),
@@ -282,6 +315,10 @@ mod tests {
         );
         assert!(!d.path().join("shards/t/old.parquet").exists());
         assert!(!dead.exists() && !unfinished.exists());
+        assert!(
+            elsewhere.exists(),
+            "another machine's staging folder was removed"
+        );
         assert_eq!(Manifest::read(d.path()).unwrap(), m);
         assert_eq!(recover(d.path()).unwrap(), 0);
     }
