@@ -1,8 +1,8 @@
 //! Dataset writes as transactions (`docs/reliability.md`).
 //!
 //! A case is built into its own staging folder,
-//! `DATASET/.staging/<host>-<pid>-<seq>-<case_id>/` ([`host_tag`]), laid out like the dataset, while the dataset is untouched. The commit then runs under the
-//! manifest lock:
+//! `DATASET/.staging/<host>-<pid>-<seq>-<case_id>/` ([`host_tag`]), laid out like the
+//! dataset, while the dataset is untouched. The commit then runs under the manifest lock:
 //!
 //! 1. every check (settings, splits, the case's source, folders that are symbolic links)
 //!    runs on the new manifest, before anything moves; a refusal removes the staging folder
