@@ -44,10 +44,8 @@ fn kill_9_at_random_points_then_validate_and_rerun() {
     let root = tmp.path().join("cases");
     two_cases(&root);
     let (rs, reference) = (root.to_str().unwrap(), tmp.path().join("reference"));
-    let t = Instant::now();
     let r = arthrocut(&["build-all", rs, "--out", reference.to_str().unwrap()]);
     assert!(r.ok, "{}", r.stderr);
-    let full = t.elapsed();
     let clean = snapshot(&reference);
 
     let ds = tmp.path().join("ds");
@@ -55,9 +53,21 @@ fn kill_9_at_random_points_then_validate_and_rerun() {
     let r = arthrocut(&["build-all", rs, "--out", d]);
     assert!(r.ok, "{}", r.stderr);
     let case_a = root.join("a");
+    // The shortest run killed below, timed warm: every kill point is drawn inside it.
+    let t = Instant::now();
+    let r = arthrocut(&["build", case_a.to_str().unwrap(), "--out", d, "--force"]);
+    assert!(r.ok, "{}", r.stderr);
+    let shortest = t.elapsed();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(18);
-    let mut killed = 0;
-    for trial in 0..28 {
+    let (mut killed, mut trials) = (0, 0);
+    // Until 20 runs were killed mid-way (a run that ends first is checked all the same).
+    while killed < 20 {
+        assert!(
+            trials < 80,
+            "only {killed} of {trials} runs were killed before they ended"
+        );
+        let trial = trials;
+        trials += 1;
         let args: Vec<&str> = if trial % 2 == 0 {
             vec!["build-all", rs, "--out", d, "--force", "--jobs", "2"]
         } else {
@@ -69,10 +79,7 @@ fn kill_9_at_random_points_then_validate_and_rerun() {
             .stderr(std::process::Stdio::null())
             .spawn()
             .unwrap();
-        // A point anywhere in the run: a single build takes about half of `full`, and two
-        // jobs finish a batch sooner than one.
-        let span = if trial % 2 == 0 { 0.7 } else { 0.4 };
-        let at = Duration::from_secs_f64(rng.random_range(0.0..span) * full.as_secs_f64());
+        let at = Duration::from_secs_f64(rng.random_range(0.0..0.9) * shortest.as_secs_f64());
         std::thread::sleep(at);
         if child.try_wait().unwrap().is_none() {
             child.kill().unwrap(); // SIGKILL
@@ -81,10 +88,7 @@ fn kill_9_at_random_points_then_validate_and_rerun() {
         child.wait().unwrap();
         validate_ok(&ds, &format!("trial {trial} ({} after {at:?})", args[0]));
     }
-    assert!(
-        killed >= 20,
-        "only {killed} of 24 runs were killed before they ended"
-    );
+    eprintln!("{killed} of {trials} runs killed mid-way");
     let r = arthrocut(&["build-all", rs, "--out", d]);
     assert!(r.ok, "{}", r.stderr);
     let after = snapshot(&ds);
