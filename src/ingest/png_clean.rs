@@ -61,23 +61,12 @@ fn chunk_name(t: &[u8]) -> String {
 
 /// Reads `path` (within `limits`), checks it and returns it without identifying chunks.
 pub fn read_clean_png(path: &Path, limits: &PngLimits) -> Result<Cleaned> {
-    let len = std::fs::metadata(path).at(path)?.len();
-    if len > limits.max_file_bytes {
-        return Err(Error::invalid(
-            path,
-            format!(
-                "PNG of {len} bytes is over the {} byte limit",
-                limits.max_file_bytes
-            ),
-        ));
-    }
-    let bytes = std::fs::read(path).at(path)?;
+    let bytes = read_bounded(path, limits)?;
     clean_png(&bytes, limits).map_err(|why| Error::invalid(path, why))
 }
 
-/// [`read_clean_png`] for a PNG, [`clean_jpeg`] for a JPEG (by the file's first bytes): a
-/// colour frame of either format, checked and without identifying data.
-pub fn read_clean_image(path: &Path, limits: &PngLimits) -> Result<Cleaned> {
+/// The file's bytes, refused unread when it is over `limits.max_file_bytes`.
+fn read_bounded(path: &Path, limits: &PngLimits) -> Result<Vec<u8>> {
     let len = std::fs::metadata(path).at(path)?.len();
     if len > limits.max_file_bytes {
         return Err(Error::invalid(
@@ -88,7 +77,13 @@ pub fn read_clean_image(path: &Path, limits: &PngLimits) -> Result<Cleaned> {
             ),
         ));
     }
-    let bytes = std::fs::read(path).at(path)?;
+    std::fs::read(path).at(path)
+}
+
+/// [`read_clean_png`] for a PNG, [`clean_jpeg`] for a JPEG (by the file's first bytes): a
+/// colour frame of either format, checked and without identifying data.
+pub fn read_clean_image(path: &Path, limits: &PngLimits) -> Result<Cleaned> {
+    let bytes = read_bounded(path, limits)?;
     if bytes.starts_with(&[0xFF, 0xD8]) {
         clean_jpeg(&bytes, limits)
     } else {

@@ -29,15 +29,7 @@ pub struct Run {
 
 /// Runs the `arthrocut` binary with `args`.
 pub fn arthrocut(args: &[&str]) -> Run {
-    let out = Command::new(env!("CARGO_BIN_EXE_arthrocut"))
-        .args(args)
-        .output()
-        .expect("binary runs");
-    Run {
-        ok: out.status.success(),
-        stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
-        stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
-    }
+    arthrocut_env(args, &[])
 }
 
 /// Runs the `arthrocut` binary with `args` and the environment variables `env` set.
