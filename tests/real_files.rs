@@ -1,0 +1,641 @@
+//! Issue 19: arthrocut's readers on real public files (`tests/data`, listed with their
+//! sources, licences and outcomes in `tests/data/SOURCES.md`). Each file is either read, with
+//! the values checked against a reader that shares no code with the crate (pydicom, nibabel,
+//! numpy, mcap-python: `tests/python/read_real_streams.py`, `tests/python/real_dicom_values.py`),
+//! or refused with the reason asserted on the message.
+//!
+//! `survey_files_listed_in_env` (ignored) runs the same readers on larger files that are not
+//! committed and prints one outcome line per file, for SOURCES.md's second table.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use arthrocut::ingest::case::McapTopics;
+use arthrocut::ingest::dicom::{DicomSeriesReader, read_dicom_series};
+use arthrocut::ingest::mcap_robot::McapRobotReader;
+use arthrocut::ingest::ndi::NdiCsvReader;
+use arthrocut::ingest::plus::PlusSequenceReader;
+use arthrocut::ingest::rtde::RtdeCsvReader;
+use arthrocut::ingest::stream::{PoseStatus, StreamReader, TimeSource};
+use arthrocut::ingest::volume::Volume;
+use common::*;
+use nalgebra::{Matrix3, UnitQuaternion};
+use serde_json::Value;
+
+/// `tests/data/<rel>`.
+fn data(rel: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data")
+        .join(rel)
+}
+
+/// Runs `tests/python/<script>` and parses its stdout as JSON.
+fn python_json(script: &str, args: &[&std::ffi::OsStr]) -> Value {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let out = std::process::Command::new(python())
+        .arg(root.join("tests/python").join(script))
+        .args(args)
+        .output()
+        .expect("python runs");
+    assert!(
+        out.status.success(),
+        "{script} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("JSON on stdout")
+}
+
+/// Exact decimal seconds text → ns (half-up past the 9th decimal), independently of the
+/// crate's decimal parser.
+fn seconds_text_to_ns(s: &str) -> i64 {
+    let (int, frac) = s.split_once('.').unwrap_or((s, ""));
+    let mut digits: Vec<u8> = frac.bytes().map(|b| b - b'0').collect();
+    digits.resize(digits.len().max(10), 0);
+    let mut ns: i64 = int.parse::<i64>().unwrap() * 1_000_000_000;
+    for (k, d) in digits[..9].iter().enumerate() {
+        ns += *d as i64 * 10i64.pow(8 - k as u32);
+    }
+    if digits[9] >= 5 {
+        ns += 1;
+    }
+    ns
+}
+
+fn f64s(v: &Value) -> Vec<f64> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect()
+}
+
+// ---------------------------------------------------------------------------------------
+// PLUS sequence files
+// ---------------------------------------------------------------------------------------
+
+/// Reads `rel` with the PLUS reader and checks every transform of every frame against the
+/// header as plain Python reads it: tool names, frame order, timestamps (exact ns), statuses,
+/// translations (mm) and rotations (as matrices, 1e-9).
+fn check_plus(rel: &str, expect_tools: &[(&str, usize)]) {
+    let path = data(rel);
+    let log = PlusSequenceReader::default()
+        .read(&path)
+        .unwrap_or_else(|e| panic!("{rel}: {e}"));
+    let want = python_json("read_real_streams.py", &["plus".as_ref(), path.as_os_str()]);
+    let tools = want["tools"].as_object().unwrap();
+    let got_names: Vec<&str> = log.tools.iter().map(|t| t.name.as_str()).collect();
+    let mut want_names: Vec<&str> = tools.keys().map(String::as_str).collect();
+    let mut sorted_got = got_names.clone();
+    sorted_got.sort();
+    want_names.sort();
+    assert_eq!(sorted_got, want_names, "{rel}: tools");
+    let counts: Vec<(&str, usize)> = log
+        .tools
+        .iter()
+        .map(|t| (t.name.as_str(), t.len()))
+        .collect();
+    let mut counts_sorted = counts.clone();
+    counts_sorted.sort();
+    let mut expect_sorted = expect_tools.to_vec();
+    expect_sorted.sort();
+    assert_eq!(counts_sorted, expect_sorted, "{rel}: tools and samples");
+    assert_eq!(log.time_source, TimeSource::Column, "{rel}");
+    let mut worst_mm = 0.0f64;
+    let mut worst_rot = 0.0f64;
+    for tool in &log.tools {
+        let w = &tools[&tool.name];
+        let stamps = w["timestamp"].as_array().unwrap();
+        let statuses = w["status"].as_array().unwrap();
+        let matrices = w["matrix"].as_array().unwrap();
+        assert_eq!(tool.len(), stamps.len(), "{rel} {}", tool.name);
+        for k in 0..tool.len() {
+            let want_ns = seconds_text_to_ns(stamps[k].as_str().unwrap());
+            assert_eq!(tool.t_dev_ns[k], want_ns, "{rel} {} sample {k}", tool.name);
+            let st = statuses[k].as_str().unwrap();
+            let want_status = if st == "OK" {
+                PoseStatus::Ok
+            } else {
+                PoseStatus::Invalid
+            };
+            assert_eq!(
+                tool.status[k], want_status,
+                "{rel} {} sample {k}",
+                tool.name
+            );
+            if !tool.status[k].has_pose() {
+                continue;
+            }
+            let m = f64s(&matrices[k]);
+            for a in 0..3 {
+                worst_mm = worst_mm.max((tool.translation_mm[k][a] - m[4 * a + 3]).abs());
+            }
+            let [w0, x, y, z] = tool.rotation_wxyz[k];
+            let q = UnitQuaternion::new_normalize(nalgebra::Quaternion::new(w0, x, y, z));
+            let r: Matrix3<f64> = q.to_rotation_matrix().into_inner();
+            for a in 0..3 {
+                for b in 0..3 {
+                    worst_rot = worst_rot.max((r[(a, b)] - m[4 * a + b]).abs());
+                }
+            }
+        }
+    }
+    eprintln!(
+        "{rel}: {:?} — worst |Δt| {worst_mm:.1e} mm, worst |ΔR| {worst_rot:.1e}",
+        counts
+    );
+    assert!(worst_mm < 1e-9, "{rel}: translation off by {worst_mm} mm");
+    // The file's rotation blocks are orthonormal only to the digits printed (the reader
+    // accepts 1e-3); the quaternion is the nearest rotation, so allow what the file lacks.
+    assert!(worst_rot < 2e-3, "{rel}: rotation off by {worst_rot}");
+}
+
+#[test]
+fn plus_tracker_buffers_read_like_their_headers() {
+    check_plus(
+        "plus/TestImages/Prostate10_tracker.igs.mha",
+        &[("ToolToTracker", 10)],
+    );
+    check_plus(
+        "plus/TestImages/SyntheticTrackerBuffer20.igs.mha",
+        &[("ToolToTracker", 20)],
+    );
+    check_plus(
+        "plus/TestImages/TimestampFilteringTest.igs.mha",
+        &[("IdentityToIdentity", 500)],
+    );
+    check_plus(
+        "plus/ConfigFiles/SlidingProbeTrackingData.igs.mha",
+        &[
+            ("NeedleToTracker", 85),
+            ("ProbeToTracker", 85),
+            ("ReferenceToTracker", 85),
+        ],
+    );
+    check_plus(
+        "plus/TestImages/ReferenceToRASCalibration.igs.mha",
+        &[("ReferenceToTracker", 93), ("StylusToTracker", 93)],
+    );
+}
+
+#[test]
+fn plus_video_sequences_read_their_tracking_header_only() {
+    check_plus(
+        "plus/TestImages/UsSimulatorOutputSpinePhantom2CurvilinearBaselineNoUS.igs.mha",
+        &[
+            ("ProbeToTracker", 15),
+            ("ReferenceToTracker", 15),
+            ("StylusToTracker", 15),
+        ],
+    );
+    check_plus(
+        "plus/TestImages/Prostate10_video.igs.mhd",
+        &[("ToolToTracker", 9)],
+    );
+    check_plus(
+        "plus/TestImages/BkCurvilinearRfData.igs.mhd",
+        &[("ReferenceToTracker", 1), ("StylusToTracker", 1)],
+    );
+}
+
+/// A PLUS header with transforms but no `Seq_Frame<N>_Timestamp` at all (an old PLUS test
+/// file): refused, naming the transform and the missing key — no time is invented.
+#[test]
+fn a_plus_sequence_without_timestamps_is_refused() {
+    let rel = "plus/TestImages/MetaImageSequenceIOTest1.igs.mhd";
+    let path = data(rel);
+    let want = python_json("read_real_streams.py", &["plus".as_ref(), path.as_os_str()]);
+    let custom = &want["tools"]["Custom"];
+    assert_eq!(custom["frame"].as_array().unwrap().len(), 567);
+    assert!(
+        custom["timestamp"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(Value::is_null),
+        "the file really has no timestamps"
+    );
+    let e = PlusSequenceReader::default()
+        .read(&path)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("MetaImageSequenceIOTest1.igs.mhd")
+            && e.contains("Custom")
+            && e.contains("no Seq_Frame0000_Timestamp"),
+        "{e}"
+    );
+}
+
+/// PLUS NRRD image sequences whose header holds no transform: refused as such.
+#[test]
+fn plus_nrrd_images_without_transforms_are_refused() {
+    for rel in [
+        "plus/TestImages/NrrdSample.igs.nrrd",
+        "plus/TestImages/ColorNrrdSample.igs.nrrd",
+    ] {
+        let path = data(rel);
+        let want = python_json("read_real_streams.py", &["plus".as_ref(), path.as_os_str()]);
+        assert_eq!(want["tools"].as_object().unwrap().len(), 0, "{rel}");
+        assert!(want["frames"].as_u64().unwrap() > 0, "{rel}: a sequence");
+        let e = PlusSequenceReader::default()
+            .read(&path)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains(rel.rsplit('/').next().unwrap())
+                && e.contains("no `Seq_Frame<N>_<A>To<B>Transform` keys"),
+            "{rel}: {e}"
+        );
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// UR RTDE recorder CSVs
+// ---------------------------------------------------------------------------------------
+
+/// Reads `rel` with the UR RTDE preset and checks every row against Python's `csv` +
+/// `float`: stamps (exact decimal → ns), q, q̇, τ (`target_moment`) bit for bit, TCP position
+/// (m → mm) and orientation (the rotation vector's matrix), digital outputs.
+fn check_rtde(rel: &str, rows: usize) {
+    let path = data(rel);
+    let got = RtdeCsvReader::ur_rtde()
+        .read(&path)
+        .unwrap_or_else(|e| panic!("{rel}: {e}"));
+    let want = python_json("read_real_streams.py", &["rtde".as_ref(), path.as_os_str()]);
+    assert_eq!(got.len(), rows, "{rel}: samples");
+    assert_eq!(want["rows"].as_u64().unwrap() as usize, rows, "{rel}");
+    assert_eq!(got.joints(), 6);
+    let stamps: Vec<i64> = want["timestamp"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| seconds_text_to_ns(s.as_str().unwrap()))
+        .collect();
+    assert_eq!(got.t_dev_ns.to_vec(), stamps, "{rel}: timestamps");
+    let flat =
+        |k: &str| -> Vec<f64> { want[k].as_array().unwrap().iter().flat_map(f64s).collect() };
+    assert_eq!(got.q_rad.to_vec(), flat("q"), "{rel}: actual_q");
+    assert_eq!(got.qd_rad_s.to_vec(), flat("qd"), "{rel}: actual_qd");
+    assert_eq!(got.tau_nm.to_vec(), flat("tau"), "{rel}: target_moment");
+    let dout: Vec<u32> = want["digital_out"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as u32)
+        .collect();
+    assert_eq!(got.digital_out.to_vec(), dout, "{rel}: digital outputs");
+    let mut worst_mm = 0.0f64;
+    let mut worst_rot = 0.0f64;
+    for (k, row) in want["tcp"].as_array().unwrap().iter().enumerate() {
+        let p = f64s(row);
+        for a in 0..3 {
+            worst_mm = worst_mm.max((got.tcp_translation_mm[k][a] - p[a] * 1000.0).abs());
+        }
+        let want_r = nalgebra::Rotation3::new(nalgebra::Vector3::new(p[3], p[4], p[5]));
+        let [w, x, y, z] = got.tcp_rotation_wxyz[k];
+        let got_r = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z))
+            .to_rotation_matrix();
+        worst_rot = worst_rot.max((got_r.matrix() - want_r.matrix()).abs().max());
+    }
+    eprintln!("{rel}: {rows} rows; TCP worst |Δp| {worst_mm:.1e} mm, |ΔR| {worst_rot:.1e}");
+    assert!(worst_mm < 1e-9, "{rel}: TCP position off by {worst_mm} mm");
+    assert!(worst_rot < 1e-12, "{rel}: TCP rotation off by {worst_rot}");
+}
+
+#[test]
+fn rtde_recorder_csvs_read_like_python_csv() {
+    check_rtde("rtde/nour427-TSSP-2024/examples/robot_data.csv", 10);
+    // Stamps written from Python floats (`4029.5389999999998`): more than 9 decimals, read
+    // to the nearest ns.
+    check_rtde(
+        "rtde/ZhizhuoUp-RTDE_Python_Client_Library_Zhizhuo/examples/robot_data.csv",
+        256,
+    );
+}
+
+/// A recorder CSV of the TCP pose only (no joint positions): refused, naming the column.
+#[test]
+fn an_rtde_csv_without_joint_positions_is_refused() {
+    let rel = "rtde/GiovanniGr-RTDE_Python_Client_Library/examples/robot_data.csv";
+    let path = data(rel);
+    let want = python_json("read_real_streams.py", &["rtde".as_ref(), path.as_os_str()]);
+    assert!(want["q"].is_null() && !want["tcp"].is_null());
+    let e = RtdeCsvReader::ur_rtde()
+        .read(&path)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("robot_data.csv:1") && e.contains("missing required column `actual_q_0`"),
+        "{e}"
+    );
+}
+
+// ---------------------------------------------------------------------------------------
+// NDI
+// ---------------------------------------------------------------------------------------
+
+/// A CSV written by a program on the NDI Combined API (not an NDI Track export): refused at
+/// its first line.
+#[test]
+fn an_ndi_api_csv_that_is_not_a_track_export_is_refused() {
+    let rel = "ndi/Andrew-Raz-ACRV-ndi_tracker_project/NDIdata_snakeravenTest_2_2_21.csv";
+    let e = NdiCsvReader::default()
+        .read(&data(rel))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("NDIdata_snakeravenTest_2_2_21.csv:1")
+            && e.contains("not an NDI Track header")
+            && e.contains("`Tools`"),
+        "{e}"
+    );
+}
+
+// ---------------------------------------------------------------------------------------
+// MCAP
+// ---------------------------------------------------------------------------------------
+
+/// rosbag2's own test bags hold no robot state: each is refused naming the missing
+/// joint-state topic and listing the file's topics with their schemas — every topic that has
+/// messages (by mcap-python) is listed, and nothing that is not in the file.
+#[test]
+fn rosbag2_test_bags_without_joint_states_are_refused_with_their_topics() {
+    let bags = [
+        "mcap/rosbag2/rosbag2_py/test/resources/mcap/talker/talker.mcap",
+        "mcap/rosbag2/rosbag2_tests/resources/mcap/cdr_test/cdr_test_0.mcap",
+        "mcap/rosbag2/rosbag2_cpp/test/rosbag2_cpp/bags/only_topics.mcap",
+        "mcap/rosbag2/rosbag2_transport/test/resources/mcap/test_bag_for_seek/test_bag_for_seek_0.mcap",
+        "mcap/rosbag2/rosbag2_tests/resources/mcap/bag_with_topics_and_service_events/bag_with_topics_and_service_events.mcap",
+    ];
+    for rel in bags {
+        let path = data(rel);
+        let want = python_json("read_real_streams.py", &["mcap".as_ref(), path.as_os_str()]);
+        let topics = want["topics"].as_object().unwrap();
+        assert!(!topics.contains_key("/joint_states"), "{rel}");
+        let e = McapRobotReader::new(McapTopics {
+            joint_states: "/joint_states".into(),
+            tcp_pose: "/tcp_pose".into(),
+            tcp_frame: None,
+        })
+        .read(&path)
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains(rel.rsplit('/').next().unwrap())
+                && e.contains("topic /joint_states")
+                && e.contains("not in the file"),
+            "{rel}: {e}"
+        );
+        let listing = e.split("the file has: ").nth(1).unwrap_or("");
+        for (topic, t) in topics {
+            if t["messages"].as_u64().unwrap() > 0 {
+                let schema = t["schema"].as_str().unwrap();
+                assert!(
+                    listing.contains(&format!("{topic} ({schema})")),
+                    "{rel}: {topic} ({schema}) not listed: {e}"
+                );
+            }
+        }
+        for item in listing.split(", ") {
+            let topic = item.split(" (").next().unwrap();
+            assert!(topics.contains_key(topic), "{rel}: lists {topic:?}: {e}");
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// DICOM: what the current reader does right
+// ---------------------------------------------------------------------------------------
+
+/// Voxels and geometry written by `real_dicom_values.py`.
+struct Values {
+    dims: [usize; 3],
+    lps_from_index: Option<nalgebra::Matrix4<f64>>,
+    voxels: Vec<f32>,
+}
+
+fn values(kind: &str, files: &[PathBuf]) -> Values {
+    let tmp = tempdir();
+    let out = tmp.path().join("v");
+    let mut args: Vec<&std::ffi::OsStr> = vec![kind.as_ref(), out.as_os_str()];
+    args.extend(files.iter().map(|f| f.as_os_str()));
+    let (ok, text) = run_python("real_dicom_values.py", &args);
+    assert!(ok, "{text}");
+    let info: Value =
+        serde_json::from_slice(&std::fs::read(out.with_extension("json")).unwrap()).unwrap();
+    let bytes = std::fs::read(out.with_extension("f32")).unwrap();
+    let voxels = bytes
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+        .collect();
+    let d = f64s(&info["dims"]);
+    let lps_from_index = info["lps_from_index"].as_array().map(|rows| {
+        let r: Vec<Vec<f64>> = rows.iter().map(f64s).collect();
+        nalgebra::Matrix4::from_fn(|i, j| r[i][j])
+    });
+    Values {
+        dims: [d[0] as usize, d[1] as usize, d[2] as usize],
+        lps_from_index,
+        voxels,
+    }
+}
+
+fn dicom_files(dir: &Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    v.sort();
+    v
+}
+
+/// The volume equals pydicom's modality-LUT values voxel for voxel, and its affine
+/// pydicom's IOP/IPP/PixelSpacing affine within 1e-6 mm.
+fn assert_same_as_pydicom(what: &str, vol: &Volume, want: &Values) {
+    assert_eq!(vol.dims(), want.dims, "{what}: dims");
+    let differing = vol
+        .voxels
+        .iter()
+        .zip(&want.voxels)
+        .filter(|(a, b)| a != b)
+        .count();
+    assert_eq!(differing, 0, "{what}: voxels differ from pydicom's");
+    let d = (vol.lps_from_index() - want.lps_from_index.unwrap())
+        .abs()
+        .max();
+    assert!(d < 1e-6, "{what}: affine off by {d} mm");
+    eprintln!(
+        "{what}: {:?} voxels = pydicom's, affine Δ {d:.1e} mm",
+        vol.dims()
+    );
+}
+
+/// pydicom's MR_small in six transfer syntaxes (explicit/implicit little endian, big endian
+/// twice, RLE, JPEG 2000 lossless): each reads to the uncompressed file's values, as pydicom
+/// reads them.
+#[test]
+fn pydicom_mr_small_reads_the_same_in_every_transfer_syntax_it_decodes() {
+    let dir = data("dicom/pydicom_mr_small");
+    let want = values("dicom", &[dir.join("MR_small.dcm")]);
+    for name in [
+        "MR_small.dcm",
+        "MR_small_implicit.dcm",
+        "MR_small_bigendian.dcm",
+        "MR_small_expb.dcm",
+        "MR_small_RLE.dcm",
+        "MR_small_jp2klossless.dcm",
+    ] {
+        let tmp = tempdir();
+        std::fs::copy(dir.join(name), tmp.path().join(name)).unwrap();
+        let vol = read_dicom_series(tmp.path(), &DicomSeriesReader::default())
+            .unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_same_as_pydicom(name, &vol, &want);
+    }
+}
+
+/// Two reconstructions of one Philips CT scan (dcm_qa_ct S21570: STD BRAIN 1 mm and BONE
+/// BRAIN 1 mm, six slices each), each read from its own folder, and pydicom's CT_small.
+#[test]
+fn real_ct_series_read_as_pydicom_reads_them() {
+    for rel in [
+        "dicom/dcm_qa_ct_philips_S21570/S2020",
+        "dicom/dcm_qa_ct_philips_S21570/S2030",
+        "dicom/pydicom_ct_small",
+    ] {
+        let dir = data(rel);
+        let want = values("dicom", &dicom_files(&dir));
+        let vol = read_dicom_series(&dir, &DicomSeriesReader::default())
+            .unwrap_or_else(|e| panic!("{rel}: {e}"));
+        assert_same_as_pydicom(rel, &vol, &want);
+    }
+}
+
+/// dcm2niix's transfer-syntax set (dcm_qa_ts: one Siemens MOSAIC image stored nine ways):
+/// every file the reader decodes (explicit/implicit little endian, big endian, RLE, JPEG
+/// lossless by two encoders, JPEG 2000) equals dcm2niix's reference voxel for voxel. The
+/// reader keeps the mosaic as one 384×384 plane today: the 64×64 tile `k` (row-major, 6 per
+/// row) is the reference's slice `k`; a demosaiced 64×64×35 volume is compared directly.
+#[test]
+fn dcm_qa_ts_transfer_syntaxes_match_the_dcm2niix_reference() {
+    let root = data("dicom/dcm_qa_ts");
+    let reference = values("nifti", &[root.join("Ref/1.nii")]);
+    assert_eq!(reference.dims, [64, 64, 35]);
+    let [n, _, slices] = reference.dims;
+    let ref_at = |x: usize, y: usize, k: usize| reference.voxels[x + n * (y + n * k)];
+    for (file, ts) in [
+        ("1.dcm", "1.2.840.10008.1.2.1"),
+        ("2.dcm", "1.2.840.10008.1.2"),
+        ("3.dcm", "1.2.840.10008.1.2.2"),
+        ("4.dcm", "1.2.840.10008.1.2.5"),
+        ("5.dcm", "1.2.840.10008.1.2.4.70"),
+        ("6.dcm", "1.2.840.10008.1.2.4.70"),
+        ("9.dcm", "1.2.840.10008.1.2.4.90"),
+    ] {
+        let tmp = tempdir();
+        std::fs::copy(root.join("In").join(file), tmp.path().join(file)).unwrap();
+        let vol = read_dicom_series(tmp.path(), &DicomSeriesReader::default())
+            .unwrap_or_else(|e| panic!("{file}: {e}"));
+        assert_eq!(
+            vol.provenance.transfer_syntax.as_deref(),
+            Some(ts),
+            "{file}"
+        );
+        let mut differing = 0usize;
+        match vol.dims() {
+            [384, 384, 1] => {
+                for k in 0..slices {
+                    let (tr, tc) = (k / 6, k % 6);
+                    for y in 0..n {
+                        for x in 0..n {
+                            if vol.at(tc * n + x, tr * n + y, 0) != ref_at(x, y, k) {
+                                differing += 1;
+                            }
+                        }
+                    }
+                }
+            }
+            [64, 64, 35] => {
+                for k in 0..slices {
+                    for y in 0..n {
+                        for x in 0..n {
+                            if vol.at(x, y, k) != ref_at(x, y, k) {
+                                differing += 1;
+                            }
+                        }
+                    }
+                }
+            }
+            other => panic!("{file}: unexpected dims {other:?}"),
+        }
+        assert_eq!(differing, 0, "{file}: voxels differ from dcm2niix's");
+        eprintln!("{file} ({ts}): {:?}, = dcm2niix reference", vol.dims());
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// Survey of uncommitted files
+// ---------------------------------------------------------------------------------------
+
+/// One outcome line: `read: …` or `refused: <message>`.
+fn outcome(kind: &str, path: &Path) -> String {
+    let topics = McapTopics {
+        joint_states: "/joint_states".into(),
+        tcp_pose: "/tcp_pose".into(),
+        tcp_frame: None,
+    };
+    let r: Result<String, String> = match kind {
+        "plus" => PlusSequenceReader::default()
+            .read(path)
+            .map(|l| {
+                l.tools
+                    .iter()
+                    .map(|t| format!("{} ×{}", t.name, t.len()))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            })
+            .map_err(|e| e.to_string()),
+        "ndi" => NdiCsvReader::default()
+            .read(path)
+            .map(|l| format!("{} tools", l.tools.len()))
+            .map_err(|e| e.to_string()),
+        "rtde" => RtdeCsvReader::ur_rtde()
+            .read(path)
+            .map(|s| {
+                format!(
+                    "{} samples, {} joints, tcp {}, tau {}",
+                    s.len(),
+                    s.joints(),
+                    !s.tcp_translation_mm.is_empty(),
+                    !s.tau_nm.is_empty()
+                )
+            })
+            .map_err(|e| e.to_string()),
+        "mcap" => McapRobotReader::new(topics)
+            .read(path)
+            .map(|s| format!("{} samples, {} joints", s.len(), s.joints()))
+            .map_err(|e| e.to_string()),
+        "dicom" => read_dicom_series(path, &DicomSeriesReader::default())
+            .map(|v| format!("{:?} {:?}", v.dims(), v.modality))
+            .map_err(|e| e.to_string()),
+        other => Err(format!("unknown kind {other}")),
+    };
+    match r {
+        Ok(s) => format!("read: {s}"),
+        Err(e) => format!("refused: {e}"),
+    }
+}
+
+/// `ARTHROCUT_REAL_FILES=list.txt cargo test --test real_files -- --ignored survey`: each
+/// line of the list is `<plus|ndi|rtde|mcap|dicom> <path>`; prints `path\toutcome`.
+#[test]
+#[ignore]
+fn survey_files_listed_in_env() {
+    let list = std::env::var("ARTHROCUT_REAL_FILES").expect("ARTHROCUT_REAL_FILES=list file");
+    for line in std::fs::read_to_string(list).unwrap().lines() {
+        let Some((kind, path)) = line.trim().split_once(' ') else {
+            continue;
+        };
+        println!("{path}\t{}", outcome(kind, Path::new(path.trim())));
+    }
+}
