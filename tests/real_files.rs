@@ -289,8 +289,8 @@ fn check_rtde(rel: &str, rows: usize) {
     let mut worst_rot = 0.0f64;
     for (k, row) in want["tcp"].as_array().unwrap().iter().enumerate() {
         let p = f64s(row);
-        for a in 0..3 {
-            worst_mm = worst_mm.max((got.tcp_translation_mm[k][a] - p[a] * 1000.0).abs());
+        for (g, w) in got.tcp_translation_mm[k].iter().zip(&p[..3]) {
+            worst_mm = worst_mm.max((g - w * 1000.0).abs());
         }
         let want_r = nalgebra::Rotation3::new(nalgebra::Vector3::new(p[3], p[4], p[5]));
         let [w, x, y, z] = got.tcp_rotation_wxyz[k];
