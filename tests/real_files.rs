@@ -145,9 +145,9 @@ fn check_plus(rel: &str, expect_tools: &[(&str, usize)]) {
         counts
     );
     assert!(worst_mm < 1e-9, "{rel}: translation off by {worst_mm} mm");
-    // The file's rotation blocks are orthonormal only to the digits printed (the reader
-    // accepts 1e-3); the quaternion is the nearest rotation, so allow what the file lacks.
-    assert!(worst_rot < 2e-3, "{rel}: rotation off by {worst_rot}");
+    // The file's rotation blocks are orthonormal only to the digits printed (≤ 7.2e-7 off
+    // here); the quaternion is a rotation, so it differs from the block by that much.
+    assert!(worst_rot < 1e-5, "{rel}: rotation off by {worst_rot}");
 }
 
 #[test]
