@@ -103,6 +103,7 @@ fn check_plus(rel: &str, expect_tools: &[(&str, usize)]) {
     assert_eq!(log.time_source, TimeSource::Column, "{rel}");
     let mut worst_mm = 0.0f64;
     let mut worst_rot = 0.0f64;
+    let mut worst_excess = f64::NEG_INFINITY;
     for tool in &log.tools {
         let w = &tools[&tool.name];
         let stamps = w["timestamp"].as_array().unwrap();
@@ -133,11 +134,15 @@ fn check_plus(rel: &str, expect_tools: &[(&str, usize)]) {
             let [w0, x, y, z] = tool.rotation_wxyz[k];
             let q = UnitQuaternion::new_normalize(nalgebra::Quaternion::new(w0, x, y, z));
             let r: Matrix3<f64> = q.to_rotation_matrix().into_inner();
-            for a in 0..3 {
-                for b in 0..3 {
-                    worst_rot = worst_rot.max((r[(a, b)] - m[4 * a + b]).abs());
-                }
-            }
+            let block = Matrix3::from_fn(|a, b| m[4 * a + b]);
+            // The file's block is orthonormal only to its printed digits: the rotation may
+            // differ from it by about that defect, and by no more.
+            let defect = (block.transpose() * block - Matrix3::identity())
+                .abs()
+                .max();
+            let d = (r - block).abs().max();
+            worst_rot = worst_rot.max(d);
+            worst_excess = worst_excess.max(d - 2.0 * defect);
         }
     }
     eprintln!(
@@ -145,9 +150,10 @@ fn check_plus(rel: &str, expect_tools: &[(&str, usize)]) {
         counts
     );
     assert!(worst_mm < 1e-9, "{rel}: translation off by {worst_mm} mm");
-    // The file's rotation blocks are orthonormal only to the digits printed (≤ 7.2e-7 off
-    // here); the quaternion is a rotation, so it differs from the block by that much.
-    assert!(worst_rot < 1e-5, "{rel}: rotation off by {worst_rot}");
+    assert!(
+        worst_excess < 1e-9,
+        "{rel}: rotation off by {worst_rot}, more than twice the block's orthonormality defect"
+    );
 }
 
 #[test]
