@@ -221,7 +221,8 @@ fn relative(a: &PoseColumn, b: &PoseColumn) -> RelativeColumn {
                 let q = r.rotation;
                 let v = r.translation.vector;
                 c.valid.push(true);
-                c.rotation_wxyz.push([q.w, q.i, q.j, q.k]);
+                c.rotation_wxyz
+                    .push(crate::ingest::stream::canonical_wxyz([q.w, q.i, q.j, q.k]));
                 c.translation_mm.push([v.x, v.y, v.z]);
             }
             _ => {
@@ -285,7 +286,8 @@ fn pose_column(
                 c.valid.push(true);
                 c.invalid.push(None);
                 c.age_ns.push(p.age_ns);
-                c.rotation_wxyz.push([q.w, q.i, q.j, q.k]);
+                c.rotation_wxyz
+                    .push(crate::ingest::stream::canonical_wxyz([q.w, q.i, q.j, q.k]));
                 c.translation_mm.push([v.x, v.y, v.z]);
             }
             Err(why) => {

@@ -120,6 +120,13 @@ pub enum Command {
         /// SeriesInstanceUID to read when the folder holds several series.
         #[arg(long)]
         series: Option<String>,
+        /// Of that series' stacks (an enhanced object split by frame type or dimension
+        /// index), read this one (1-based, as the listing numbers them).
+        #[arg(long, requires = "series")]
+        stack: Option<usize>,
+        /// Prefer this modality when choosing a series by rule (e.g. CT or MR).
+        #[arg(long)]
+        modality: Option<String>,
         /// Read series with missing slices or non-uniform spacing (with the median step).
         #[arg(long)]
         allow_irregular_spacing: bool,
@@ -352,11 +359,15 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             src,
             out,
             series,
+            stack,
+            modality,
             allow_irregular_spacing,
             json,
         } => {
             let reader = crate::ingest::dicom::DicomSeriesReader {
                 series_uid: series,
+                stack,
+                modality,
                 allow_irregular_spacing,
                 ..Default::default()
             };

@@ -44,13 +44,24 @@ pub struct CaseManifest {
     pub imaging: Option<ImagingChoice>,
 }
 
-/// `[imaging]`: the series to read from `files.ct_dicom` (default: chosen by rule — CT, then
-/// the most slices — and reported).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// `[imaging]`: the series to read from `files.ct_dicom` and `files.mr_dicom` (default:
+/// chosen by rule — the modality, ORIGINAL, magnitude, then the most slices — and reported;
+/// a tie is refused).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ImagingChoice {
     /// SeriesInstanceUID of the CT series.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ct_series_uid: Option<String>,
+    /// Which stack of that series (1-based, as the reader lists them), when it splits.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ct_stack: Option<usize>,
+    /// SeriesInstanceUID of the MR series in `files.mr_dicom`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mr_series_uid: Option<String>,
+    /// Which stack of the MR series (e.g. the magnitude of an enhanced field-map object).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mr_stack: Option<usize>,
 }
 
 /// Left or right knee.
@@ -73,6 +84,9 @@ pub struct FileMap {
     pub ct_nifti: Option<String>,
     /// The MR as NIfTI.
     pub mr_nifti: Option<String>,
+    /// Folder holding the MR DICOM series (searched recursively; read by the CT's rules).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mr_dicom: Option<String>,
     /// Surgical plan.
     pub plan: String,
     /// Patient registration and tool calibration.
@@ -358,6 +372,31 @@ impl CaseManifest {
                 ),
             ));
         }
+        if let Some(i) = &self.imaging {
+            for (what, uid, stack) in [
+                ("ct", &i.ct_series_uid, i.ct_stack),
+                ("mr", &i.mr_series_uid, i.mr_stack),
+            ] {
+                match (uid, stack) {
+                    (None, Some(_)) => {
+                        return Err(Error::invalid(
+                            path,
+                            format!(
+                                "imaging.{what}_stack needs imaging.{what}_series_uid: a stack \
+                                 number counts within one series"
+                            ),
+                        ));
+                    }
+                    (_, Some(0)) => {
+                        return Err(Error::invalid(
+                            path,
+                            format!("imaging.{what}_stack counts from 1"),
+                        ));
+                    }
+                    _ => {}
+                }
+            }
+        }
         if let Some(s) = &self.subject
             && (s.is_empty() || s.len() > 128 || s.chars().any(char::is_control))
         {
@@ -416,6 +455,7 @@ impl FileMap {
             ("ct_dicom", &self.ct_dicom),
             ("ct_nifti", &self.ct_nifti),
             ("mr_nifti", &self.mr_nifti),
+            ("mr_dicom", &self.mr_dicom),
             ("robot_csv", &self.robot_csv),
             ("robot_mcap", &self.robot_mcap),
             ("rgbd", &self.rgbd),

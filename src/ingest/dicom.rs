@@ -4,17 +4,26 @@
 //!    Files without the `DICM` preamble and DICOMDIRs are skipped and counted; a file that
 //!    has the preamble but does not parse is an error (a corrupt slice is never dropped
 //!    silently).
+//!    Objects that are no slice of a volume are **classified and skipped**, counted and
+//!    listed ([`SkipKind`]): no image (SR, presentation state), a storage class that is not
+//!    cross-sectional (secondary capture such as a dose or exam summary), a localizer, a
+//!    Siemens MOSAIC (refused by name if its series is asked for), and CT/MR/PET images that
+//!    cannot be placed (refused if their series is the one read).
 //! 2. **Group** by SeriesInstanceUID, then split where orientation, pixel spacing,
-//!    rows/columns or image type differ. With several candidates the reader picks by rule
-//!    (the wanted modality, then the most slices, then the UID) and says which, or the caller
-//!    names the SeriesInstanceUID.
+//!    rows/columns or image type differ, and into separate volumes where an enhanced frame's
+//!    frame type, its dimension index values (all but the in-stack position) or the echo
+//!    differ. With several candidates the reader picks by rule (the wanted modality, ORIGINAL
+//!    before DERIVED, magnitude before phase/real/imaginary/maps, then the most slices) and
+//!    says which; a **tie is refused** with the candidates listed, and the caller names the
+//!    SeriesInstanceUID (and stack).
 //! 3. **Geometry**: slices sorted by ImagePositionPatient projected on the slice normal
 //!    (IOP row × column) — never by InstanceNumber. The slice step is the median of the
 //!    position differences; missing slices, non-uniform spacing, duplicate positions, gantry
 //!    tilt (a step not parallel to the normal) and mixed orientations are refused.
 //! 4. **Pixels** are decoded in parallel (rayon) by `dicom-pixeldata` (native, deflate, RLE,
-//!    JPEG baseline/lossless, JPEG 2000 via `openjp2`) with the modality LUT
-//!    (RescaleSlope/Intercept, also from functional groups) applied, into `f32`.
+//!    JPEG baseline/lossless, JPEG 2000 via `openjp2`, JPEG-LS via CharLS with the `jpeg-ls`
+//!    feature) with the modality LUT (RescaleSlope/Intercept, also per frame from functional
+//!    groups) applied, into `f32`.
 //!
 //! Enhanced multi-frame objects are read frame by frame: each frame is a slice whose
 //! position, orientation and spacing come from the per-frame and shared functional groups.
@@ -34,7 +43,7 @@ use nalgebra::{Matrix4, Vector3};
 use rayon::prelude::*;
 use serde::Serialize;
 
-use super::volume::{Modality, Provenance, Volume, VolumeFormat, VolumeLimits};
+use super::volume::{Modality, Provenance, SkippedSummary, Volume, VolumeFormat, VolumeLimits};
 use crate::error::{Error, IoContext, Result};
 use crate::geom::VolumeGeometry;
 
@@ -43,6 +52,9 @@ use crate::geom::VolumeGeometry;
 pub struct DicomSeriesReader {
     /// Read exactly this SeriesInstanceUID (e.g. from `case.toml`).
     pub series_uid: Option<String>,
+    /// Of the chosen series' stacks (an enhanced object split by frame type or dimension
+    /// index, or echoes), read this one: its 1-based number as [`describe`] lists it.
+    pub stack: Option<usize>,
     /// Prefer series of this modality when choosing by rule (e.g. `CT`).
     pub modality: Option<String>,
     /// Relative deviation of a slice step from the median above which spacing is called
@@ -61,6 +73,7 @@ impl Default for DicomSeriesReader {
     fn default() -> Self {
         DicomSeriesReader {
             series_uid: None,
+            stack: None,
             modality: None,
             spacing_tolerance: 1e-3,
             allow_irregular_spacing: false,
@@ -77,8 +90,13 @@ pub struct SliceHeader {
     pub path: PathBuf,
     /// Frame index within the file (0 for single-frame objects).
     pub frame: u32,
+    /// For a slice of a Siemens MOSAIC: which tile of the frame it is.
+    pub tile: Option<MosaicTile>,
     /// SeriesInstanceUID (0020,000E).
     pub series_uid: String,
+    /// SeriesNumber (0020,0011), when present (for messages: it tells series apart on a
+    /// console without any free text).
+    pub series_number: Option<i64>,
     /// Modality (0008,0060).
     pub modality: String,
     /// Rows (0028,0010).
@@ -93,6 +111,13 @@ pub struct SliceHeader {
     pub position_mm: [f64; 3],
     /// ImageType (0008,0008), joined with `\`.
     pub image_type: String,
+    /// What separates this plane's volume from other volumes of the same series at the same
+    /// positions: the frame type and complex component of an enhanced frame, its dimension
+    /// index values other than the in-stack position, or the echo number. Empty when nothing
+    /// does.
+    pub split: String,
+    /// Whether the plane is a magnitude image (not phase, real, imaginary or a field map).
+    pub magnitude: bool,
     /// Transfer syntax UID of the file.
     pub transfer_syntax: String,
     /// SamplesPerPixel (0028,0002).
@@ -125,12 +150,87 @@ impl SliceHeader {
 pub struct SeriesCandidate {
     /// SeriesInstanceUID.
     pub series_uid: String,
+    /// SeriesNumber, when the slices carry one.
+    pub series_number: Option<i64>,
     /// Modality of its slices.
     pub modality: String,
     /// What distinguishes it from other stacks of the same series (size, spacing, IOP, type).
     pub stack_key: String,
+    /// What splits it from other volumes of its series (frame type, dimension index, echo;
+    /// see [`SliceHeader::split`]).
+    pub split: String,
+    /// Its number among its series' stacks, from 1 (stacks sorted by key).
+    pub stack: usize,
+    /// How many stacks its series has.
+    pub stacks_in_series: usize,
     /// Its slices, in scan order (not yet sorted).
     pub slices: Vec<SliceHeader>,
+}
+
+impl SeriesCandidate {
+    /// ImageType value 1 is `ORIGINAL` (not `DERIVED`).
+    fn original(&self) -> bool {
+        let t = &self.slices[0].image_type;
+        !t.starts_with("DERIVED")
+    }
+
+    fn magnitude(&self) -> bool {
+        self.slices.iter().all(|s| s.magnitude)
+    }
+}
+
+/// Why an object of a DICOM folder is not a slice of any volume.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SkipKind {
+    /// No 128-byte preamble and `DICM` (a README, a thumbnail, a non-DICOM export).
+    NotDicom,
+    /// A DICOMDIR (a media index, no pixels).
+    Dicomdir,
+    /// A DICOM object without an image (a structured report, a presentation state, a raw
+    /// data or a waveform object).
+    NoImage,
+    /// An image of a storage class that is not cross-sectional (secondary capture, screen
+    /// save, ultrasound, X-ray, a vendor-private class): no volume geometry.
+    NotCrossSectional,
+    /// A CT localizer, scout or topogram (ImageType `LOCALIZER`).
+    Localizer,
+    /// A Siemens MOSAIC: the slices of a volume tiled in one frame (ImageType `MOSAIC`).
+    Mosaic,
+    /// A CT, MR or PET image that cannot be placed in patient space (missing or unreadable
+    /// position, orientation or spacing). Refused if its series is the one read.
+    NoGeometry,
+}
+
+impl SkipKind {
+    /// A short label for notes and `inspect`.
+    pub fn label(self) -> &'static str {
+        match self {
+            SkipKind::NotDicom => "not DICOM",
+            SkipKind::Dicomdir => "DICOMDIR",
+            SkipKind::NoImage => "no image (report, presentation state, raw data)",
+            SkipKind::NotCrossSectional => "not a cross-sectional image (secondary capture, …)",
+            SkipKind::Localizer => "localizer",
+            SkipKind::Mosaic => "Siemens MOSAIC",
+            SkipKind::NoGeometry => "no patient geometry",
+        }
+    }
+}
+
+/// An object of the folder that is no slice of a volume, and why.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SkippedObject {
+    /// The file.
+    pub path: PathBuf,
+    /// Why it is skipped.
+    pub kind: SkipKind,
+    /// Its SOP Class UID, when it is DICOM.
+    pub sop_class: Option<String>,
+    /// Its SeriesInstanceUID, when it has one.
+    pub series_uid: Option<String>,
+    /// For [`SkipKind::NoGeometry`]: the record and what is wrong, raised if the series is
+    /// read.
+    pub problem: Option<(String, String)>,
 }
 
 /// What a folder scan found.
@@ -138,14 +238,76 @@ pub struct SeriesCandidate {
 pub struct DicomScan {
     /// Stacks, sorted by series UID then key.
     pub candidates: Vec<SeriesCandidate>,
-    /// Files that are not DICOM images (no `DICM` preamble, DICOMDIR, no pixel data).
-    pub skipped: Vec<PathBuf>,
+    /// Objects that are no slice of a volume, with the reason.
+    pub skipped: Vec<SkippedObject>,
 }
 
-/// A one-line description of a candidate, for messages (UID, modality, slices, key).
+impl DicomScan {
+    /// The skipped objects counted by kind, e.g. `2 not a cross-sectional image (…), 1 no
+    /// image (…)`; `None` when nothing was skipped.
+    pub fn skipped_note(&self) -> Option<String> {
+        if self.skipped.is_empty() {
+            return None;
+        }
+        let mut counts: BTreeMap<SkipKind, usize> = BTreeMap::new();
+        for s in &self.skipped {
+            *counts.entry(s.kind).or_default() += 1;
+        }
+        Some(format!(
+            "{} files skipped as no volume slice: {}",
+            self.skipped.len(),
+            counts
+                .iter()
+                .map(|(k, n)| format!("{n} {}", k.label()))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ))
+    }
+}
+
+/// The standard name of a SOP Class UID (`Secondary Capture Image Storage`), else the UID.
+pub fn sop_class_name(uid: &str) -> String {
+    use dicom_core::dictionary::UidDictionary;
+    dicom_dictionary_std::StandardSopClassDictionary
+        .by_uid(uid)
+        .map(|e| e.name.to_string())
+        .unwrap_or_else(|| format!("SOP class {uid}"))
+}
+
+/// Storage classes whose images are slices of a volume with patient geometry: CT, MR and PET,
+/// single-frame, enhanced and legacy-converted.
+const CROSS_SECTIONAL_SOP_CLASSES: [&str; 10] = [
+    "1.2.840.10008.5.1.4.1.1.2",     // CT Image Storage
+    "1.2.840.10008.5.1.4.1.1.2.1",   // Enhanced CT Image Storage
+    "1.2.840.10008.5.1.4.1.1.2.2",   // Legacy Converted Enhanced CT Image Storage
+    "1.2.840.10008.5.1.4.1.1.4",     // MR Image Storage
+    "1.2.840.10008.5.1.4.1.1.4.1",   // Enhanced MR Image Storage
+    "1.2.840.10008.5.1.4.1.1.4.3",   // Enhanced MR Color Image Storage
+    "1.2.840.10008.5.1.4.1.1.4.4",   // Legacy Converted Enhanced MR Image Storage
+    "1.2.840.10008.5.1.4.1.1.128",   // Positron Emission Tomography Image Storage
+    "1.2.840.10008.5.1.4.1.1.130",   // Enhanced PET Image Storage
+    "1.2.840.10008.5.1.4.1.1.128.1", // Legacy Converted Enhanced PET Image Storage
+];
+
+/// A one-line description of a candidate, for messages (UID, number, stack, modality,
+/// slices, key). No free-text attribute is used (descriptions may hold patient data).
 pub fn describe(c: &SeriesCandidate) -> String {
+    let number = c
+        .series_number
+        .map(|n| format!(" (series number {n})"))
+        .unwrap_or_default();
+    let stack = if c.stacks_in_series > 1 {
+        format!(" stack {} of {}", c.stack, c.stacks_in_series)
+    } else {
+        String::new()
+    };
+    let split = if c.split.is_empty() {
+        String::new()
+    } else {
+        format!(", {}", c.split)
+    };
     format!(
-        "series {} ({}, {} slices, {})",
+        "series {}{number}{stack} ({}, {} slices, {}{split})",
         c.series_uid,
         c.modality,
         c.slices.len(),
@@ -234,29 +396,253 @@ fn in_group(group: Option<&InMemDicomObject>, seq: Tag) -> Option<&InMemDicomObj
     group.and_then(|g| first_item(g, seq))
 }
 
-/// Reads the headers of one file into its image planes (several for a multi-frame object).
-fn read_header(path: &Path) -> Result<Option<Vec<SliceHeader>>> {
+/// Reads top-level elements stored with VR UN (explicit-VR files from tools that did not know
+/// the tag) as their dictionary VR: text VRs from their bytes, binary numbers little-endian.
+/// Without it a UN PixelSpacing reads as the ASCII codes of its digits.
+fn reinterpret_un(obj: &mut InMemDicomObject, transfer_syntax: &str) {
+    use dicom_core::dictionary::{DataDictionary, DataDictionaryEntry, VirtualVr};
+    use dicom_core::header::Header;
+    use dicom_core::{DataElement, PrimitiveValue, VR};
+    if transfer_syntax == "1.2.840.10008.1.2.2" {
+        return; // explicit big endian: binary UN values would need swapping; left as they are
+    }
+    let un: Vec<Tag> = obj
+        .iter()
+        .filter(|e| e.vr() == VR::UN)
+        .map(|e| e.tag())
+        .collect();
+    for tag in un {
+        let Some(vr) = dicom_dictionary_std::StandardDataDictionary
+            .by_tag(tag)
+            .and_then(|entry| match entry.vr() {
+                VirtualVr::Exact(vr) => Some(vr),
+                VirtualVr::Xs => Some(VR::US),
+                _ => None,
+            })
+        else {
+            continue;
+        };
+        let Some(bytes) = elem(obj, tag)
+            .and_then(|e| e.to_bytes().ok())
+            .map(|b| b.into_owned())
+        else {
+            continue;
+        };
+        let numbers = |size: usize| bytes.len() % size == 0;
+        let value = match vr {
+            VR::AE
+            | VR::AS
+            | VR::CS
+            | VR::DA
+            | VR::DS
+            | VR::DT
+            | VR::IS
+            | VR::LO
+            | VR::PN
+            | VR::SH
+            | VR::TM
+            | VR::UC
+            | VR::UI => {
+                let t = String::from_utf8_lossy(&bytes);
+                let t = t.trim_end_matches(['\0', ' ']);
+                PrimitiveValue::Strs(t.split('\\').map(|v| v.trim().to_string()).collect())
+            }
+            VR::LT | VR::ST | VR::UT | VR::UR => PrimitiveValue::from(
+                String::from_utf8_lossy(&bytes)
+                    .trim_end_matches(['\0', ' '])
+                    .to_string(),
+            ),
+            VR::US if numbers(2) => PrimitiveValue::U16(
+                bytes
+                    .chunks_exact(2)
+                    .map(|c| u16::from_le_bytes([c[0], c[1]]))
+                    .collect(),
+            ),
+            VR::SS if numbers(2) => PrimitiveValue::I16(
+                bytes
+                    .chunks_exact(2)
+                    .map(|c| i16::from_le_bytes([c[0], c[1]]))
+                    .collect(),
+            ),
+            VR::UL if numbers(4) => PrimitiveValue::U32(
+                bytes
+                    .chunks_exact(4)
+                    .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect(),
+            ),
+            VR::SL if numbers(4) => PrimitiveValue::I32(
+                bytes
+                    .chunks_exact(4)
+                    .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect(),
+            ),
+            VR::FL if numbers(4) => PrimitiveValue::F32(
+                bytes
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect(),
+            ),
+            VR::FD if numbers(8) => PrimitiveValue::F64(
+                bytes
+                    .chunks_exact(8)
+                    .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
+                    .collect(),
+            ),
+            _ => continue,
+        };
+        obj.put(DataElement::new(tag, vr, value));
+    }
+}
+
+/// One slice of a Siemens MOSAIC frame: tile `index` (row-major, `per_row` tiles a row) of a
+/// `frame_rows` × `frame_columns` frame; the slice's own Rows × Columns are the tile's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MosaicTile {
+    /// Tile number = slice number in acquisition order, from 0.
+    pub index: u32,
+    /// Tiles per mosaic row (and column): ⌈√NumberOfImagesInMosaic⌉.
+    pub per_row: u32,
+    /// Rows of the whole frame.
+    pub frame_rows: u32,
+    /// Columns of the whole frame.
+    pub frame_columns: u32,
+}
+
+/// Values of the Siemens CSA image header (0029,xx10 under the `SIEMENS CSA HEADER` creator,
+/// format `SV10`): the item strings of tag `name`, or `None` (no header, another format, or
+/// no such tag). Bounds are checked at every step: a damaged header reads as absent.
+fn csa_values(obj: &InMemDicomObject, name: &str) -> Option<Vec<String>> {
+    let block = (0x10u16..=0xFF)
+        .find(|&b| text(obj, Tag(0x0029, b)).is_some_and(|c| c == "SIEMENS CSA HEADER"))?;
+    let bytes = elem(obj, Tag(0x0029, (block << 8) | 0x10))?
+        .to_bytes()
+        .ok()?;
+    let b: &[u8] = &bytes;
+    let u32_at =
+        |p: usize| -> Option<u32> { Some(u32::from_le_bytes(b.get(p..p + 4)?.try_into().ok()?)) };
+    if b.get(..4)? != b"SV10" {
+        return None;
+    }
+    let tags_n = u32_at(8)? as usize;
+    let mut pos = 16usize;
+    for _ in 0..tags_n.min(1024) {
+        let raw_name = b.get(pos..pos + 64)?;
+        let tag_name = String::from_utf8_lossy(raw_name.split(|&c| c == 0).next()?).into_owned();
+        let items = u32_at(pos + 76)? as usize;
+        pos += 84;
+        let mut values = Vec::new();
+        for _ in 0..items.min(4096) {
+            let len = u32_at(pos + 4)? as usize;
+            pos += 16;
+            let v = b.get(pos..pos.checked_add(len)?)?;
+            values.push(
+                String::from_utf8_lossy(v.split(|&c| c == 0).next().unwrap_or_default())
+                    .trim()
+                    .to_string(),
+            );
+            pos = pos.checked_add((len + 3) & !3)?;
+        }
+        if tag_name == name {
+            return Some(values.into_iter().filter(|v| !v.is_empty()).collect());
+        }
+    }
+    None
+}
+
+/// How a Siemens MOSAIC frame unpacks: the number of slices (the private `SIEMENS MR HEADER`
+/// NumberOfImagesInMosaic, else the CSA header's) and the direction of increasing slice
+/// number (the CSA SliceNormalVector, else row × column cosines).
+fn mosaic_layout(obj: &InMemDicomObject) -> Option<(u32, Option<[f64; 3]>)> {
+    let private = (0x10u16..=0xFF)
+        .find(|&b| text(obj, Tag(0x0019, b)).is_some_and(|c| c == "SIEMENS MR HEADER"))
+        .and_then(|b| elem(obj, Tag(0x0019, (b << 8) | 0x0A)))
+        .and_then(|e| e.to_int::<u32>().ok());
+    let n = private.or_else(|| {
+        csa_values(obj, "NumberOfImagesInMosaic")?
+            .first()?
+            .parse::<f64>()
+            .ok()
+            .filter(|v| v.fract() == 0.0 && *v >= 1.0)
+            .map(|v| v as u32)
+    })?;
+    let normal = csa_values(obj, "SliceNormalVector").and_then(|v| {
+        let x: Vec<f64> = v.iter().filter_map(|s| s.parse().ok()).collect();
+        (x.len() == 3 && x.iter().all(|c| c.is_finite())).then(|| [x[0], x[1], x[2]])
+    });
+    Some((n, normal))
+}
+
+/// What one file holds.
+#[derive(Debug)]
+enum Object {
+    /// Image planes that may be slices of a volume.
+    Planes(Vec<SliceHeader>),
+    /// No slice of any volume.
+    Skipped(SkippedObject),
+}
+
+/// ImageType or FrameType values naming a non-magnitude image.
+fn names_non_magnitude(values: &str) -> bool {
+    values.split('\\').any(|v| {
+        matches!(
+            v.trim(),
+            "P" | "PHASE" | "R" | "REAL" | "I" | "IMAGINARY" | "FIELD_MAP" | "B0 MAP" | "B0MAP"
+        )
+    })
+}
+
+/// Reads the headers of one file into its image planes (several for a multi-frame object), or
+/// says why it holds none.
+fn read_header(path: &Path) -> Result<Object> {
+    let skip = |kind, sop_class: Option<String>, series_uid: Option<String>| {
+        Ok(Object::Skipped(SkippedObject {
+            path: path.to_path_buf(),
+            kind,
+            sop_class,
+            series_uid,
+            problem: None,
+        }))
+    };
     if !has_dicm_preamble(path)? {
-        return Ok(None);
+        return skip(SkipKind::NotDicom, None, None);
     }
     super::dicom_lengths::check_element_lengths(path)?;
-    let obj = OpenFileOptions::new()
+    let mut obj = OpenFileOptions::new()
         .read_until(tags::PIXEL_DATA)
         .open_file(path)
         .map_err(|e| Error::invalid(path, format!("not a readable DICOM file: {e}")))?;
-    let meta = obj.meta();
-    let sop_class = meta
-        .media_storage_sop_class_uid()
+    let ts = obj
+        .meta()
+        .transfer_syntax()
         .trim_end_matches('\0')
         .to_string();
+    reinterpret_un(&mut obj, &ts);
+    let meta = obj.meta();
+    let o: &InMemDicomObject = &obj;
+    let sop_class = text(o, tags::SOP_CLASS_UID)
+        .filter(|s| !s.is_empty())
+        .unwrap_or_else(|| {
+            meta.media_storage_sop_class_uid()
+                .trim_end_matches('\0')
+                .to_string()
+        });
     if sop_class == "1.2.840.10008.1.3.10" {
-        return Ok(None); // DICOMDIR
+        return skip(SkipKind::Dicomdir, Some(sop_class), None);
     }
     let transfer_syntax = meta.transfer_syntax().trim_end_matches('\0').to_string();
-    let o: &InMemDicomObject = &obj;
+    let series = text(o, tags::SERIES_INSTANCE_UID).filter(|s| !s.is_empty());
     let Some(rows) = elem(o, tags::ROWS) else {
-        return Ok(None); // not an image (e.g. a structured report, a presentation state)
+        return skip(SkipKind::NoImage, Some(sop_class), series);
     };
+    if !CROSS_SECTIONAL_SOP_CLASSES.contains(&sop_class.as_str()) {
+        return skip(SkipKind::NotCrossSectional, Some(sop_class), series);
+    }
+    let image_type = text(o, tags::IMAGE_TYPE).unwrap_or_default();
+    let type_values: Vec<&str> = image_type.split('\\').map(str::trim).collect();
+    if type_values.contains(&"LOCALIZER") {
+        return skip(SkipKind::Localizer, Some(sop_class), series);
+    }
+    let mosaic = type_values.contains(&"MOSAIC");
     let int = |e: &InMemElement, tag: Tag| -> Result<u32> {
         e.to_int::<u32>().map_err(|err| Error::AtRecord {
             path: path.into(),
@@ -288,15 +674,14 @@ fn read_header(path: &Path) -> Result<Option<Vec<SliceHeader>>> {
         Some(e) => int(e, tags::NUMBER_OF_FRAMES)?.max(1),
         None => 1,
     };
-    let series_uid = text(o, tags::SERIES_INSTANCE_UID)
-        .filter(|s| !s.is_empty())
-        .ok_or_else(|| Error::AtRecord {
-            path: path.into(),
-            record: tag_name(tags::SERIES_INSTANCE_UID),
-            message: "SeriesInstanceUID is missing or empty".into(),
-        })?;
+    let series_uid = series.ok_or_else(|| Error::AtRecord {
+        path: path.into(),
+        record: tag_name(tags::SERIES_INSTANCE_UID),
+        message: "SeriesInstanceUID is missing or empty".into(),
+    })?;
     let modality = text(o, tags::MODALITY).unwrap_or_default();
-    let image_type = text(o, tags::IMAGE_TYPE).unwrap_or_default();
+    let series_number = elem(o, tags::SERIES_NUMBER).and_then(|e| e.to_int::<i64>().ok());
+    let echo = elem(o, tags::ECHO_NUMBERS).and_then(|e| e.to_int::<i64>().ok());
 
     let shared = first_item(o, tags::SHARED_FUNCTIONAL_GROUPS_SEQUENCE);
     let per_frame: Vec<&InMemDicomObject> = elem(o, tags::PER_FRAME_FUNCTIONAL_GROUPS_SEQUENCE)
@@ -304,15 +689,88 @@ fn read_header(path: &Path) -> Result<Option<Vec<SliceHeader>>> {
         .map(|items| items.iter().collect())
         .unwrap_or_default();
     if frames > 1 && per_frame.len() != frames as usize {
-        return Err(Error::AtRecord {
-            path: path.into(),
-            record: tag_name(tags::PER_FRAME_FUNCTIONAL_GROUPS_SEQUENCE),
-            message: format!(
-                "{frames} frames but {} per-frame functional group items: cannot place the frames",
-                per_frame.len()
-            ),
-        });
+        // Frames without their own positions: refused if the series is read, else skipped.
+        return Ok(Object::Skipped(SkippedObject {
+            path: path.to_path_buf(),
+            kind: SkipKind::NoGeometry,
+            sop_class: Some(sop_class),
+            series_uid: Some(series_uid),
+            problem: Some((
+                tag_name(tags::PER_FRAME_FUNCTIONAL_GROUPS_SEQUENCE),
+                format!(
+                    "{frames} frames but {} per-frame functional group items: cannot place \
+                     the frames",
+                    per_frame.len()
+                ),
+            )),
+        }));
     }
+    // Which dimension index values leave the volume (all but the in-stack position).
+    let dimension_pointers: Vec<Option<Tag>> = elem(o, tags::DIMENSION_INDEX_SEQUENCE)
+        .and_then(|e| e.items())
+        .map(|items| {
+            items
+                .iter()
+                .map(|i| {
+                    elem(i, tags::DIMENSION_INDEX_POINTER).and_then(|e| e.value().to_tag().ok())
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    let in_stack = |k: usize| {
+        matches!(
+            dimension_pointers.get(k).copied().flatten(),
+            Some(t) if t == tags::IN_STACK_POSITION_NUMBER || t == tags::IMAGE_POSITION_PATIENT
+        )
+    };
+    let frame_type_seqs = [
+        tags::MR_IMAGE_FRAME_TYPE_SEQUENCE,
+        tags::CT_IMAGE_FRAME_TYPE_SEQUENCE,
+        tags::PET_FRAME_TYPE_SEQUENCE,
+    ];
+    // What splits frame `f` from other volumes of the series, and whether it is a magnitude.
+    let split_of = |f: usize| -> (String, bool) {
+        let mut parts = Vec::new();
+        let mut magnitude = !names_non_magnitude(&image_type);
+        let group = per_frame.get(f).copied();
+        let frame_type = [group, shared]
+            .into_iter()
+            .find_map(|g| frame_type_seqs.iter().find_map(|&seq| in_group(g, seq)));
+        if let Some(ft) = frame_type {
+            let t = text(ft, tags::FRAME_TYPE).unwrap_or_default();
+            let c = text(ft, tags::COMPLEX_IMAGE_COMPONENT).unwrap_or_default();
+            magnitude =
+                !names_non_magnitude(&t) && !matches!(c.as_str(), "PHASE" | "REAL" | "IMAGINARY");
+            parts.push(format!(
+                "frame type {t}{}",
+                if c.is_empty() {
+                    String::new()
+                } else {
+                    format!(" {c}")
+                }
+            ));
+        }
+        if let Some(values) = in_group(group, tags::FRAME_CONTENT_SEQUENCE)
+            .and_then(|fc| elem(fc, tags::DIMENSION_INDEX_VALUES))
+            .and_then(|e| e.to_multi_int::<i64>().ok())
+        {
+            let kept: Vec<String> = values
+                .iter()
+                .enumerate()
+                .filter(|&(k, _)| !in_stack(k))
+                .map(|(_, v)| v.to_string())
+                .collect();
+            if !kept.is_empty() && kept.len() < values.len() {
+                parts.push(format!("dimension index {}", kept.join("\\")));
+            }
+        }
+        if per_frame.is_empty()
+            && let Some(e) = echo
+        {
+            parts.push(format!("echo {e}"));
+        }
+        (parts.join(", "), magnitude)
+    };
     // A value: top level, else the per-frame group, else the shared group.
     let lookup = |tag: Tag, seq: Tag, n: usize, frame: usize| -> Result<Option<Vec<f64>>> {
         if let Some(v) = floats(path, o, tag, n)? {
@@ -336,8 +794,7 @@ fn read_header(path: &Path) -> Result<Option<Vec<SliceHeader>>> {
         },
         message: "missing: the slice cannot be placed in patient space".into(),
     };
-    let mut out = Vec::with_capacity(frames as usize);
-    for f in 0..frames as usize {
+    let geometry = |f: usize| -> Result<([f64; 2], [f64; 6], [f64; 3])> {
         let spacing = lookup(tags::PIXEL_SPACING, tags::PIXEL_MEASURES_SEQUENCE, 2, f)?
             .ok_or_else(|| missing(tags::PIXEL_SPACING, f))?;
         let iop = lookup(
@@ -373,26 +830,191 @@ fn read_header(path: &Path) -> Result<Option<Vec<SliceHeader>>> {
                 ),
             });
         }
+        Ok((
+            [spacing[0], spacing[1]],
+            std::array::from_fn(|k| iop[k]),
+            [ipp[0], ipp[1], ipp[2]],
+        ))
+    };
+    let mut out = Vec::with_capacity(frames as usize);
+    for f in 0..frames as usize {
+        let (pixel_spacing_mm, orientation, position_mm) = match geometry(f) {
+            Ok(g) => g,
+            // A slice that cannot be placed: refused if its series is read, else skipped.
+            Err(Error::AtRecord {
+                record, message, ..
+            }) => {
+                return Ok(Object::Skipped(SkippedObject {
+                    path: path.to_path_buf(),
+                    kind: SkipKind::NoGeometry,
+                    sop_class: Some(sop_class),
+                    series_uid: Some(series_uid),
+                    problem: Some((record, message)),
+                }));
+            }
+            Err(e) => return Err(e),
+        };
+        let (split, magnitude) = split_of(f);
+        if mosaic {
+            return mosaic_slices(
+                path,
+                o,
+                MosaicFrame {
+                    rows,
+                    columns,
+                    pixel_spacing_mm,
+                    orientation,
+                    position_mm,
+                },
+                SliceHeader {
+                    path: path.to_path_buf(),
+                    frame: 0,
+                    tile: None,
+                    series_uid,
+                    series_number,
+                    modality,
+                    rows,
+                    columns,
+                    pixel_spacing_mm,
+                    orientation,
+                    position_mm,
+                    image_type,
+                    split,
+                    magnitude,
+                    transfer_syntax,
+                    samples_per_pixel,
+                },
+                sop_class,
+            );
+        }
         out.push(SliceHeader {
             path: path.to_path_buf(),
             frame: f as u32,
+            tile: None,
             series_uid: series_uid.clone(),
+            series_number,
             modality: modality.clone(),
             rows,
             columns,
-            pixel_spacing_mm: [spacing[0], spacing[1]],
-            orientation: std::array::from_fn(|k| iop[k]),
-            position_mm: [ipp[0], ipp[1], ipp[2]],
+            pixel_spacing_mm,
+            orientation,
+            position_mm,
             image_type: image_type.clone(),
+            split,
+            magnitude,
             transfer_syntax: transfer_syntax.clone(),
             samples_per_pixel,
         });
     }
-    Ok(Some(out))
+    Ok(Object::Planes(out))
+}
+
+/// The geometry of a whole MOSAIC frame as its header gives it.
+struct MosaicFrame {
+    rows: u32,
+    columns: u32,
+    pixel_spacing_mm: [f64; 2],
+    orientation: [f64; 6],
+    position_mm: [f64; 3],
+}
+
+/// Unpacks a Siemens MOSAIC frame into its slices (as nibabel's and dcm2niix's readers do):
+/// ⌈√n⌉ tiles a row; ImagePositionPatient is the corner of the whole frame, so the first
+/// slice's corner moves by half the frame less one tile along rows and columns; slice k lies
+/// k · SpacingBetweenSlices (else SliceThickness) along the CSA SliceNormalVector (else
+/// row × column). Each file is its own volume (one time point): its InstanceNumber splits it.
+/// Without the slice count the file is skipped as [`SkipKind::Mosaic`], and refused by name
+/// if asked for.
+fn mosaic_slices(
+    path: &Path,
+    o: &InMemDicomObject,
+    frame: MosaicFrame,
+    template: SliceHeader,
+    sop_class: String,
+) -> Result<Object> {
+    let skip = || {
+        Ok(Object::Skipped(SkippedObject {
+            path: path.to_path_buf(),
+            kind: SkipKind::Mosaic,
+            sop_class: Some(sop_class.clone()),
+            series_uid: Some(template.series_uid.clone()),
+            problem: None,
+        }))
+    };
+    let Some((n, csa_normal)) = mosaic_layout(o) else {
+        return skip();
+    };
+    let per_row = (f64::from(n).sqrt().ceil()) as u32;
+    if n == 0 || per_row == 0 || frame.rows % per_row != 0 || frame.columns % per_row != 0 {
+        return skip();
+    }
+    let (tile_rows, tile_columns) = (frame.rows / per_row, frame.columns / per_row);
+    let spacing = [tags::SPACING_BETWEEN_SLICES, tags::SLICE_THICKNESS]
+        .iter()
+        .find_map(|&t| {
+            elem(o, t)
+                .and_then(|e| e.to_float64().ok())
+                .filter(|v| v.is_finite() && *v > 0.0)
+        });
+    let Some(spacing) = spacing else {
+        return Err(Error::AtRecord {
+            path: path.into(),
+            record: tag_name(tags::SPACING_BETWEEN_SLICES),
+            message: "a MOSAIC needs SpacingBetweenSlices or SliceThickness to place its slices"
+                .into(),
+        });
+    };
+    let iop = frame.orientation;
+    let row_dir = Vector3::new(iop[0], iop[1], iop[2]);
+    let col_dir = Vector3::new(iop[3], iop[4], iop[5]);
+    let normal = match csa_normal {
+        Some(v) => {
+            let v = Vector3::from(v);
+            if (v.norm() - 1.0).abs() > 1e-3 {
+                return skip();
+            }
+            v
+        }
+        None => row_dir.cross(&col_dir),
+    };
+    let corner = Vector3::from(frame.position_mm)
+        + row_dir * (frame.pixel_spacing_mm[1] * f64::from(frame.columns - tile_columns) / 2.0)
+        + col_dir * (frame.pixel_spacing_mm[0] * f64::from(frame.rows - tile_rows) / 2.0);
+    let instance = elem(o, tags::INSTANCE_NUMBER).and_then(|e| e.to_int::<i64>().ok());
+    let split = [
+        template.split.clone(),
+        instance
+            .map(|i| format!("mosaic instance {i}"))
+            .unwrap_or_default(),
+    ]
+    .into_iter()
+    .filter(|p| !p.is_empty())
+    .collect::<Vec<_>>()
+    .join(", ");
+    let slices = (0..n)
+        .map(|k| {
+            let p = corner + normal * (spacing * f64::from(k));
+            SliceHeader {
+                tile: Some(MosaicTile {
+                    index: k,
+                    per_row,
+                    frame_rows: frame.rows,
+                    frame_columns: frame.columns,
+                }),
+                rows: tile_rows,
+                columns: tile_columns,
+                position_mm: [p.x, p.y, p.z],
+                split: split.clone(),
+                ..template.clone()
+            }
+        })
+        .collect();
+    Ok(Object::Planes(slices))
 }
 
 /// Scans `dir` recursively, reading headers only (in parallel), and groups the image planes
-/// into candidate stacks.
+/// into candidate stacks: one per series, geometry and split (frame type, dimension index,
+/// echo).
 pub fn scan_dicom_folder(dir: &Path) -> Result<DicomScan> {
     if !dir.is_dir() {
         return Err(Error::invalid(
@@ -402,25 +1024,32 @@ pub fn scan_dicom_folder(dir: &Path) -> Result<DicomScan> {
     }
     let mut files = Vec::new();
     walk(dir, &mut files)?;
-    let headers: Vec<(PathBuf, Option<Vec<SliceHeader>>)> = files
+    let objects: Vec<Object> = files
         .into_par_iter()
-        .map(|p| read_header(&p).map(|h| (p, h)))
+        .map(|p| read_header(&p))
         .collect::<Result<_>>()?;
-    let mut groups: BTreeMap<(String, String), SeriesCandidate> = BTreeMap::new();
+    let mut groups: BTreeMap<(String, String, String), SeriesCandidate> = BTreeMap::new();
     let mut scan = DicomScan::default();
-    for (path, h) in headers {
-        let Some(planes) = h else {
-            scan.skipped.push(path);
-            continue;
+    for object in objects {
+        let planes = match object {
+            Object::Skipped(s) => {
+                scan.skipped.push(s);
+                continue;
+            }
+            Object::Planes(p) => p,
         };
         for s in planes {
-            let key = (s.series_uid.clone(), s.stack_key());
+            let key = (s.series_uid.clone(), s.split.clone(), s.stack_key());
             groups
                 .entry(key.clone())
                 .or_insert_with(|| SeriesCandidate {
                     series_uid: key.0.clone(),
+                    series_number: s.series_number,
                     modality: s.modality.clone(),
-                    stack_key: key.1.clone(),
+                    stack_key: key.2.clone(),
+                    split: key.1.clone(),
+                    stack: 0,
+                    stacks_in_series: 0,
                     slices: Vec::new(),
                 })
                 .slices
@@ -428,10 +1057,32 @@ pub fn scan_dicom_folder(dir: &Path) -> Result<DicomScan> {
         }
     }
     scan.candidates = groups.into_values().collect();
+    let mut per_series: BTreeMap<String, usize> = BTreeMap::new();
+    for c in &mut scan.candidates {
+        let n = per_series.entry(c.series_uid.clone()).or_default();
+        *n += 1;
+        c.stack = *n;
+    }
+    for c in &mut scan.candidates {
+        c.stacks_in_series = per_series[&c.series_uid];
+    }
     Ok(scan)
 }
 
-/// Chooses the stack to read: the named series (which must be one stack), else by rule.
+/// The rule [`choose`] applies, in order, as a sentence.
+fn rule_text(reader: &DicomSeriesReader) -> String {
+    format!(
+        "{}ORIGINAL before DERIVED, then magnitude before phase, real, imaginary and field \
+         maps, then the most slices",
+        reader
+            .modality
+            .as_deref()
+            .map(|m| format!("modality {m}, then "))
+            .unwrap_or_default()
+    )
+}
+
+/// Chooses the stack to read: the named series (and stack), else by rule, which a tie refuses.
 /// Returns the candidate and, when there was a choice, a sentence saying what was chosen.
 fn choose<'a>(
     dir: &Path,
@@ -439,71 +1090,158 @@ fn choose<'a>(
     reader: &DicomSeriesReader,
 ) -> Result<(&'a SeriesCandidate, Option<String>)> {
     let c = &scan.candidates;
+    let skipped_note = || {
+        scan.skipped_note()
+            .map(|n| format!(" ({n})"))
+            .unwrap_or_default()
+    };
+    let mosaic_hint = || {
+        if scan.skipped.iter().any(|s| s.kind == SkipKind::Mosaic) {
+            " A Siemens MOSAIC tiles a volume's slices in one frame and is not unpacked here: \
+             convert it with dcm2niix and give the NIfTI (files.mr_nifti or files.ct_nifti)."
+        } else {
+            ""
+        }
+    };
     if c.is_empty() {
         return Err(Error::invalid(
             dir,
+            format!("no DICOM volume found{}.{}", skipped_note(), mosaic_hint()),
+        ));
+    }
+    let mut pool: Vec<&SeriesCandidate> = match &reader.series_uid {
+        Some(uid) => {
+            let matching: Vec<&SeriesCandidate> =
+                c.iter().filter(|s| &s.series_uid == uid).collect();
+            if matching.is_empty() {
+                let kinds: Vec<&str> = scan
+                    .skipped
+                    .iter()
+                    .filter(|s| s.series_uid.as_deref() == Some(uid))
+                    .map(|s| s.kind.label())
+                    .collect();
+                if !kinds.is_empty() {
+                    return Err(Error::invalid(
+                        dir,
+                        format!(
+                            "series {uid} holds no volume: its {} objects are skipped ({}).{}",
+                            kinds.len(),
+                            kinds[0],
+                            mosaic_hint()
+                        ),
+                    ));
+                }
+                return Err(Error::invalid(
+                    dir,
+                    format!(
+                        "series {uid} not found; the folder holds: {}",
+                        c.iter().map(describe).collect::<Vec<_>>().join("; ")
+                    ),
+                ));
+            }
+            matching
+        }
+        None => {
+            let wanted =
+                |s: &SeriesCandidate| reader.modality.as_deref().is_none_or(|m| s.modality == m);
+            if c.iter().any(wanted) {
+                c.iter().filter(|s| wanted(s)).collect()
+            } else {
+                c.iter().collect()
+            }
+        }
+    };
+    if let Some(k) = reader.stack {
+        let uid = pool[0].series_uid.clone();
+        if reader.series_uid.is_none() || k == 0 {
+            return Err(Error::invalid(
+                dir,
+                format!("a stack number ({k}) needs the series it belongs to, and counts from 1"),
+            ));
+        }
+        pool.retain(|s| s.stack == k);
+        if pool.is_empty() {
+            return Err(Error::invalid(
+                dir,
+                format!(
+                    "series {uid} has no stack {k}; its stacks: {}",
+                    c.iter()
+                        .filter(|s| s.series_uid == uid)
+                        .map(describe)
+                        .collect::<Vec<_>>()
+                        .join("; ")
+                ),
+            ));
+        }
+    }
+    let rank = |s: &SeriesCandidate| (s.original(), s.magnitude(), s.slices.len());
+    let top = pool
+        .iter()
+        .map(|s| rank(s))
+        .max()
+        .expect("pool is not empty");
+    let best: Vec<&SeriesCandidate> = pool.iter().copied().filter(|s| rank(s) == top).collect();
+    // Two stacks of one series with the same split but different geometry: a series with
+    // mixed geometry, not a choice to make.
+    for b in &best {
+        let same: Vec<&SeriesCandidate> = c
+            .iter()
+            .filter(|s| s.series_uid == b.series_uid && s.split == b.split)
+            .collect();
+        if same.len() > 1 {
+            return Err(mixed(dir, &same));
+        }
+    }
+    if best.len() > 1 {
+        return Err(Error::invalid(
+            dir,
             format!(
-                "no DICOM image found ({} files skipped as not DICOM images)",
-                scan.skipped.len()
+                "{} stacks tie under the series rule ({}), and arthrocut does not pick one \
+                 silently (two reconstructions of one scan, say, differ in kernel and range): \
+                 {}. Name the one to read: [imaging] ct_series_uid / mr_series_uid (and \
+                 ct_stack / mr_stack) in case.toml, or --series (and --stack) on the command line.",
+                best.len(),
+                rule_text(reader),
+                best.iter()
+                    .map(|s| describe(s))
+                    .collect::<Vec<_>>()
+                    .join("; ")
             ),
         ));
     }
-    if let Some(uid) = &reader.series_uid {
-        let matching: Vec<&SeriesCandidate> = c.iter().filter(|s| &s.series_uid == uid).collect();
-        return match matching.as_slice() {
-            [] => Err(Error::invalid(
-                dir,
-                format!(
-                    "series {uid} not found; the folder holds: {}",
-                    c.iter().map(describe).collect::<Vec<_>>().join("; ")
-                ),
-            )),
-            [one] => Ok((one, None)),
-            many => Err(mixed(dir, many)),
-        };
-    }
-    let wanted = |s: &SeriesCandidate| reader.modality.as_deref().is_none_or(|m| s.modality == m);
-    let pool: Vec<&SeriesCandidate> = if c.iter().any(wanted) {
-        c.iter().filter(|s| wanted(s)).collect()
-    } else {
-        c.iter().collect()
-    };
-    let best = pool
-        .iter()
-        .copied()
-        .max_by(|a, b| {
-            a.slices
-                .len()
-                .cmp(&b.slices.len())
-                .then_with(|| b.series_uid.cmp(&a.series_uid))
-        })
-        .expect("pool is not empty");
-    // Two stacks of the chosen series: a series with mixed geometry, not a choice to make.
-    let same_uid: Vec<&SeriesCandidate> = c
-        .iter()
-        .filter(|s| s.series_uid == best.series_uid)
-        .collect();
-    if same_uid.len() > 1 {
-        return Err(mixed(dir, &same_uid));
+    let chosen = best[0];
+    // A slice of the chosen series that cannot be placed makes the volume incomplete.
+    if let Some(bad) = scan.skipped.iter().find(|s| {
+        s.kind == SkipKind::NoGeometry && s.series_uid.as_deref() == Some(&chosen.series_uid)
+    }) {
+        let (record, message) = bad.problem.clone().unwrap_or_default();
+        return Err(Error::AtRecord {
+            path: bad.path.clone(),
+            record,
+            message: format!(
+                "{message} (a slice of the series read, {})",
+                chosen.series_uid
+            ),
+        });
     }
     let note = (c.len() > 1).then(|| {
         format!(
-            "{} candidate stacks; read {} (rule: {}most slices); others: {}",
+            "{} candidate stacks; read {} (rule: {}); others: {}",
             c.len(),
-            describe(best),
-            reader
-                .modality
-                .as_deref()
-                .map(|m| format!("modality {m}, then "))
-                .unwrap_or_default(),
+            describe(chosen),
+            if reader.series_uid.is_some() {
+                "the series named".to_string()
+            } else {
+                rule_text(reader)
+            },
             c.iter()
-                .filter(|s| !std::ptr::eq(*s, best))
+                .filter(|s| !std::ptr::eq(*s, chosen))
                 .map(describe)
                 .collect::<Vec<_>>()
                 .join("; ")
         )
     });
-    Ok((best, note))
+    Ok((chosen, note))
 }
 
 fn mixed(dir: &Path, stacks: &[&SeriesCandidate]) -> Error {
@@ -663,12 +1401,7 @@ pub fn read_dicom_series(dir: &Path, reader: &DicomSeriesReader) -> Result<Volum
     let (stack, note) = choose(dir, &scan, reader)?;
     let (slices, geometry, mut warnings) = stack_geometry(dir, stack, reader)?;
     warnings.extend(note);
-    if !scan.skipped.is_empty() {
-        warnings.push(format!(
-            "{} files skipped (not DICOM images)",
-            scan.skipped.len()
-        ));
-    }
+    warnings.extend(scan.skipped_note());
     let first = &slices[0];
     if first.samples_per_pixel != 1 {
         return Err(Error::AtRecord {
@@ -701,13 +1434,14 @@ pub fn read_dicom_series(dir: &Path, reader: &DicomSeriesReader) -> Result<Volum
     // frame straight into its slice of the volume.
     let mut voxels = vec![0f32; geometry.len()];
     let mut slots: Vec<Option<&mut [f32]>> = voxels.chunks_mut(plane).map(Some).collect();
-    let mut by_file: BTreeMap<&Path, Vec<(u32, &mut [f32])>> = BTreeMap::new();
+    let mut by_file: BTreeMap<&Path, Vec<Slot>> = BTreeMap::new();
     for (k, s) in slices.iter().enumerate() {
-        if let Some(slot) = slots.get_mut(k).and_then(Option::take) {
-            by_file
-                .entry(s.path.as_path())
-                .or_default()
-                .push((s.frame, slot));
+        if let Some(out) = slots.get_mut(k).and_then(Option::take) {
+            by_file.entry(s.path.as_path()).or_default().push(Slot {
+                frame: s.frame,
+                tile: s.tile,
+                out,
+            });
         }
     }
     by_file
@@ -729,16 +1463,84 @@ pub fn read_dicom_series(dir: &Path, reader: &DicomSeriesReader) -> Result<Volum
             series_uid: Some(first.series_uid.clone()),
             transfer_syntax: Some(transfer_syntaxes.join(", ")),
             warnings,
+            skipped: scan
+                .skipped
+                .iter()
+                .map(|s| SkippedSummary {
+                    file: s
+                        .path
+                        .strip_prefix(dir)
+                        .unwrap_or(&s.path)
+                        .display()
+                        .to_string(),
+                    kind: s.kind,
+                    sop_class: s.sop_class.as_deref().map(sop_class_name),
+                })
+                .collect(),
         },
     })
 }
 
+/// Where one slice's values go: its frame (and MOSAIC tile) and its plane of the volume.
+struct Slot<'a> {
+    frame: u32,
+    tile: Option<MosaicTile>,
+    out: &'a mut [f32],
+}
+
+/// Decodes the slots of one file into modality values: whole frames straight into their
+/// plane; MOSAIC tiles cut from their frame, decoded once.
+fn decode_frames(path: &Path, slots: Vec<Slot>) -> Result<()> {
+    let mut frames: Vec<(u32, &mut [f32])> = Vec::new();
+    let mut tiles: BTreeMap<u32, Vec<(MosaicTile, &mut [f32])>> = BTreeMap::new();
+    for s in slots {
+        match s.tile {
+            None => frames.push((s.frame, s.out)),
+            Some(t) => tiles.entry(s.frame).or_default().push((t, s.out)),
+        }
+    }
+    let mut whole: Vec<(u32, Vec<f32>)> = tiles
+        .iter()
+        .map(|(&f, t)| {
+            (
+                f,
+                vec![0f32; (t[0].0.frame_rows * t[0].0.frame_columns) as usize],
+            )
+        })
+        .collect();
+    {
+        let mut targets: Vec<(u32, &mut [f32])> = frames;
+        targets.extend(whole.iter_mut().map(|(f, v)| (*f, v.as_mut_slice())));
+        decode_whole_frames(path, targets)?;
+    }
+    for (f, frame) in &whole {
+        for (t, out) in tiles.remove(f).unwrap_or_default() {
+            let (tile_rows, tile_columns) = (t.frame_rows / t.per_row, t.frame_columns / t.per_row);
+            let (r0, c0) = (
+                t.index / t.per_row * tile_rows,
+                t.index % t.per_row * tile_columns,
+            );
+            for (y, row) in out.chunks_exact_mut(tile_columns as usize).enumerate() {
+                let start = ((r0 + y as u32) * t.frame_columns + c0) as usize;
+                row.copy_from_slice(&frame[start..start + tile_columns as usize]);
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Decodes `frames` of one file into modality values, each into its output slice.
-fn decode_frames(path: &Path, frames: Vec<(u32, &mut [f32])>) -> Result<()> {
+fn decode_whole_frames(path: &Path, frames: Vec<(u32, &mut [f32])>) -> Result<()> {
     super::dicom_lengths::check_element_lengths(path)?;
-    let obj = OpenFileOptions::new()
+    let mut obj = OpenFileOptions::new()
         .open_file(path)
         .map_err(|e| Error::invalid(path, format!("not a readable DICOM file: {e}")))?;
+    let ts = obj
+        .meta()
+        .transfer_syntax()
+        .trim_end_matches('\0')
+        .to_string();
+    reinterpret_un(&mut obj, &ts);
     if let Some(native) = NativePixels::of(&obj) {
         for (f, out) in frames {
             native.frame(path, f, out)?;
@@ -759,6 +1561,12 @@ fn decode_frames(path: &Path, frames: Vec<(u32, &mut [f32])>) -> Result<()> {
         record: format!("transfer syntax {ts} ({ts_name})"),
         message: format!("cannot decode the pixel data: {e}"),
     };
+    if JPEG_LS.contains(&ts.as_str()) && !cfg!(feature = "jpeg-ls") {
+        return Err(cannot(
+            &"this build has no JPEG-LS decoder: build arthrocut with `--features jpeg-ls` \
+              (CharLS, compiled from source; needs cmake)",
+        ));
+    }
     // dicom-pixeldata builds a 2^BitsStored lookup table and asserts 1 ≤ BitsStored ≤ 32:
     // a damaged header must be an error, not a panic or a table of gigabytes.
     let bits = |t: Tag| elem(&obj, t).and_then(|e| e.to_int::<u16>().ok());
@@ -791,6 +1599,9 @@ fn check_frame_len(path: &Path, frame: u32, got: usize, plane: usize) -> Result<
         message: format!("decoded {got} values, expected rows × columns = {plane}"),
     })
 }
+
+/// JPEG-LS lossless and near-lossless, decoded by CharLS with the `jpeg-ls` feature.
+const JPEG_LS: [&str; 2] = ["1.2.840.10008.1.2.4.80", "1.2.840.10008.1.2.4.81"];
 
 /// Uncompressed little-endian transfer syntaxes (implicit and explicit VR).
 const NATIVE_LITTLE_ENDIAN: [&str; 2] = ["1.2.840.10008.1.2", "1.2.840.10008.1.2.1"];
@@ -971,6 +1782,13 @@ mod tests {
 
     use super::*;
 
+    fn planes(path: &Path) -> Vec<SliceHeader> {
+        match read_header(path).unwrap() {
+            Object::Planes(p) => p,
+            Object::Skipped(s) => panic!("{} skipped: {:?}", path.display(), s.kind),
+        }
+    }
+
     fn fixture() -> PathBuf {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/tiny")
     }
@@ -993,10 +1811,7 @@ mod tests {
 
     /// Files sorted by position along the normal (the order the reader must find).
     fn by_position(files: &[PathBuf]) -> Vec<PathBuf> {
-        let mut h: Vec<SliceHeader> = files
-            .iter()
-            .map(|f| read_header(f).unwrap().unwrap().remove(0))
-            .collect();
+        let mut h: Vec<SliceHeader> = files.iter().map(|f| planes(f).remove(0)).collect();
         let n = h[0].normal();
         h.sort_by(|a, b| {
             Vector3::from(a.position_mm)
@@ -1022,7 +1837,7 @@ mod tests {
     }
 
     fn ipp(path: &Path) -> [f64; 3] {
-        read_header(path).unwrap().unwrap()[0].position_mm
+        planes(path)[0].position_mm
     }
 
     fn set_ipp(path: &Path, p: [f64; 3]) {
@@ -1149,7 +1964,7 @@ mod tests {
         // Gantry tilt: each slice shifted sideways in proportion to its index.
         let (tmp, files) = series_copy();
         let s = by_position(&files);
-        let iop = read_header(&s[0]).unwrap().unwrap()[0].orientation;
+        let iop = planes(&s[0])[0].orientation;
         for (k, f) in s.iter().enumerate() {
             let p = ipp(f);
             set_ipp(
@@ -1191,9 +2006,7 @@ mod tests {
             });
         }
         fs::write(tmp.path().join("README.txt"), "not dicom").unwrap();
-        let main_uid = read_header(&files[0]).unwrap().unwrap()[0]
-            .series_uid
-            .clone();
+        let main_uid = planes(&files[0])[0].series_uid.clone();
         let v = read_dicom_series(tmp.path(), &DicomSeriesReader::default()).unwrap();
         assert_eq!(v.provenance.series_uid.as_deref(), Some(main_uid.as_str()));
         assert!(
@@ -1358,33 +2171,83 @@ mod tests {
 
         // Empty folder.
         let tmp = tempfile::tempdir().unwrap();
-        assert!(err(tmp.path()).contains("no DICOM image found"));
+        assert!(err(tmp.path()).contains("no DICOM volume found"));
     }
 
-    #[test]
-    fn an_enhanced_multiframe_object_reads_like_the_single_frame_series() {
+    /// One frame stack of a synthetic enhanced object: its frame type, complex component and
+    /// rescale slope (the pixels are the fixture's).
+    struct FrameStack {
+        frame_type: &'static str,
+        complex: &'static str,
+        slope: &'static str,
+    }
+
+    /// The fixture series as one enhanced multi-frame object in a new folder, frames stored
+    /// in reverse order, one copy of the slices per stack (dimension index: stack id,
+    /// in-stack position, then the stack's number as a third index).
+    fn enhanced(sorted: &[PathBuf], stacks: &[FrameStack]) -> tempfile::TempDir {
         use dicom_core::value::DataSetSequence;
-        let (tmp, files) = series_copy();
-        let want = read_dicom_series(tmp.path(), &DicomSeriesReader::default()).unwrap();
-        let sorted = by_position(&files);
         let seq = |tag: Tag, items: Vec<InMemDicomObject>| {
             DataElement::new(tag, VR::SQ, DataSetSequence::from(items))
         };
         let item =
             |elems: Vec<DataElement<InMemDicomObject>>| InMemDicomObject::from_element_iter(elems);
         let get = |o: &InMemDicomObject, tag: Tag| o.element(tag).unwrap().clone();
-        // Frames stored in reverse order: the reader must place them by their positions.
+        let mut mf = open_file(&sorted[0]).unwrap();
         let mut pixels = Vec::new();
         let mut per_frame = Vec::new();
-        for f in sorted.iter().rev() {
-            let o = open_file(f).unwrap();
-            pixels.extend_from_slice(&o.element(tags::PIXEL_DATA).unwrap().to_bytes().unwrap());
-            per_frame.push(item(vec![seq(
-                tags::PLANE_POSITION_SEQUENCE,
-                vec![item(vec![get(&o, tags::IMAGE_POSITION_PATIENT)])],
-            )]));
+        for (k, st) in stacks.iter().enumerate() {
+            for (pos, f) in sorted.iter().enumerate().rev() {
+                let o = open_file(f).unwrap();
+                pixels.extend_from_slice(&o.element(tags::PIXEL_DATA).unwrap().to_bytes().unwrap());
+                let mut groups = vec![
+                    seq(
+                        tags::PLANE_POSITION_SEQUENCE,
+                        vec![item(vec![get(&o, tags::IMAGE_POSITION_PATIENT)])],
+                    ),
+                    seq(
+                        tags::FRAME_CONTENT_SEQUENCE,
+                        vec![item(vec![DataElement::new(
+                            tags::DIMENSION_INDEX_VALUES,
+                            VR::UL,
+                            PrimitiveValue::U32(
+                                [1u32, pos as u32 + 1, k as u32 + 1].into_iter().collect(),
+                            ),
+                        )])],
+                    ),
+                    seq(
+                        tags::PIXEL_VALUE_TRANSFORMATION_SEQUENCE,
+                        vec![item(vec![
+                            get(&mf, tags::RESCALE_INTERCEPT),
+                            DataElement::new(
+                                tags::RESCALE_SLOPE,
+                                VR::DS,
+                                PrimitiveValue::from(st.slope),
+                            ),
+                            get(&mf, tags::RESCALE_TYPE),
+                        ])],
+                    ),
+                ];
+                if !st.frame_type.is_empty() {
+                    groups.push(seq(
+                        tags::MR_IMAGE_FRAME_TYPE_SEQUENCE,
+                        vec![item(vec![
+                            DataElement::new(
+                                tags::FRAME_TYPE,
+                                VR::CS,
+                                PrimitiveValue::from(st.frame_type),
+                            ),
+                            DataElement::new(
+                                tags::COMPLEX_IMAGE_COMPONENT,
+                                VR::CS,
+                                PrimitiveValue::from(st.complex),
+                            ),
+                        ])],
+                    ));
+                }
+                per_frame.push(item(groups));
+            }
         }
-        let mut mf = open_file(&sorted[0]).unwrap();
         let shared = item(vec![
             seq(
                 tags::PIXEL_MEASURES_SEQUENCE,
@@ -1397,15 +2260,21 @@ mod tests {
                 tags::PLANE_ORIENTATION_SEQUENCE,
                 vec![item(vec![get(&mf, tags::IMAGE_ORIENTATION_PATIENT)])],
             ),
-            seq(
-                tags::PIXEL_VALUE_TRANSFORMATION_SEQUENCE,
-                vec![item(vec![
-                    get(&mf, tags::RESCALE_INTERCEPT),
-                    get(&mf, tags::RESCALE_SLOPE),
-                    get(&mf, tags::RESCALE_TYPE),
-                ])],
-            ),
         ]);
+        let pointer = |t: Tag| {
+            item(vec![
+                DataElement::new(
+                    tags::DIMENSION_INDEX_POINTER,
+                    VR::AT,
+                    PrimitiveValue::from(t),
+                ),
+                DataElement::new(
+                    tags::FUNCTIONAL_GROUP_POINTER,
+                    VR::AT,
+                    PrimitiveValue::from(tags::FRAME_CONTENT_SEQUENCE),
+                ),
+            ])
+        };
         for tag in [
             tags::IMAGE_POSITION_PATIENT,
             tags::IMAGE_ORIENTATION_PATIENT,
@@ -1419,7 +2288,15 @@ mod tests {
         mf.put(DataElement::new(
             tags::NUMBER_OF_FRAMES,
             VR::IS,
-            PrimitiveValue::from(sorted.len().to_string()),
+            PrimitiveValue::from((sorted.len() * stacks.len()).to_string()),
+        ));
+        mf.put(seq(
+            tags::DIMENSION_INDEX_SEQUENCE,
+            vec![
+                pointer(tags::STACK_ID),
+                pointer(tags::IN_STACK_POSITION_NUMBER),
+                pointer(tags::TEMPORAL_POSITION_INDEX),
+            ],
         ));
         mf.put(seq(tags::SHARED_FUNCTIONAL_GROUPS_SEQUENCE, vec![shared]));
         mf.put(seq(tags::PER_FRAME_FUNCTIONAL_GROUPS_SEQUENCE, per_frame));
@@ -1430,6 +2307,30 @@ mod tests {
         ));
         let dir = tempfile::tempdir().unwrap();
         mf.write_to_file(dir.path().join("enhanced.dcm")).unwrap();
+        dir
+    }
+
+    #[test]
+    fn an_enhanced_multiframe_object_reads_like_the_single_frame_series() {
+        let (tmp, files) = series_copy();
+        let want = read_dicom_series(tmp.path(), &DicomSeriesReader::default()).unwrap();
+        let sorted = by_position(&files);
+        let slope = open_file(&files[0])
+            .unwrap()
+            .element(tags::RESCALE_SLOPE)
+            .unwrap()
+            .to_str()
+            .unwrap()
+            .to_string();
+        let slope: &'static str = Box::leak(slope.into_boxed_str());
+        let dir = enhanced(
+            &sorted,
+            &[FrameStack {
+                frame_type: "",
+                complex: "",
+                slope,
+            }],
+        );
         drop(tmp);
 
         let got = read_dicom_series(dir.path(), &DicomSeriesReader::default()).unwrap();
@@ -1445,7 +2346,283 @@ mod tests {
             .count();
         assert_eq!(
             differing, 0,
-            "voxels (rescale from the shared functional group)"
+            "voxels (rescale from the per-frame functional groups)"
+        );
+    }
+
+    /// Finding 3 of issue 19, reproduced: an enhanced MR holding a magnitude and a field map
+    /// at the same positions (Philips' B0 map object) splits into two stacks by frame type
+    /// and dimension index; the rule reads the magnitude, and the map is read when named.
+    #[test]
+    fn an_enhanced_object_with_two_stacks_splits_and_each_reads() {
+        let (tmp, files) = series_copy();
+        let want = read_dicom_series(tmp.path(), &DicomSeriesReader::default()).unwrap();
+        let intercept = open_file(&files[0])
+            .unwrap()
+            .element(tags::RESCALE_INTERCEPT)
+            .unwrap()
+            .to_float64()
+            .unwrap();
+        let slope = open_file(&files[0])
+            .unwrap()
+            .element(tags::RESCALE_SLOPE)
+            .unwrap()
+            .to_float64()
+            .unwrap();
+        let sorted = by_position(&files);
+        let dir = enhanced(
+            &sorted,
+            &[
+                FrameStack {
+                    frame_type: "ORIGINAL\\PRIMARY\\FIELD_MAP\\NONE",
+                    complex: "REAL",
+                    slope: "2",
+                },
+                FrameStack {
+                    frame_type: "ORIGINAL\\PRIMARY\\M\\NONE",
+                    complex: "MAGNITUDE",
+                    slope: "1",
+                },
+            ],
+        );
+        let scan = scan_dicom_folder(dir.path()).unwrap();
+        assert_eq!(
+            scan.candidates.len(),
+            2,
+            "{:?}",
+            scan.candidates.iter().map(describe).collect::<Vec<_>>()
+        );
+        let magnitude = read_dicom_series(dir.path(), &DicomSeriesReader::default()).unwrap();
+        assert_eq!(magnitude.geometry.dims, want.geometry.dims);
+        let d = (magnitude.lps_from_index() - want.lps_from_index())
+            .abs()
+            .max();
+        assert!(d < 1e-9, "affine differs by {d}");
+        let note = magnitude.provenance.warnings.join("\n");
+        assert!(
+            note.contains("magnitude before phase") && note.contains("MAGNITUDE"),
+            "{note}"
+        );
+        // Slope 1 against the fixture's own rescale: raw·1 + b from raw·s + b.
+        let raw = |v: f32| (f64::from(v) - intercept) / slope;
+        let worst = magnitude
+            .voxels
+            .iter()
+            .zip(&want.voxels)
+            .map(|(&m, &w)| (f64::from(m) - (raw(w) + intercept)).abs())
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-3, "magnitude voxels differ by {worst}");
+        let uid = magnitude.provenance.series_uid.clone();
+        let map_stack = scan
+            .candidates
+            .iter()
+            .find(|c| c.split.contains("FIELD_MAP"))
+            .unwrap()
+            .stack;
+        let map = read_dicom_series(
+            dir.path(),
+            &DicomSeriesReader {
+                series_uid: uid,
+                stack: Some(map_stack),
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let worst = map
+            .voxels
+            .iter()
+            .zip(&want.voxels)
+            .map(|(&m, &w)| (f64::from(m) - (raw(w) * 2.0 + intercept)).abs())
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-3, "field map voxels differ by {worst}");
+        // Without a frame type the two stacks are told apart by the dimension index alone,
+        // and neither is preferred: a tie, refused with both listed.
+        let plain = FrameStack {
+            frame_type: "",
+            complex: "",
+            slope: "1",
+        };
+        let dir = enhanced(
+            &sorted,
+            &[
+                plain,
+                FrameStack {
+                    frame_type: "",
+                    complex: "",
+                    slope: "3",
+                },
+            ],
+        );
+        let e = err(dir.path());
+        assert!(
+            e.contains("2 stacks tie") && e.contains("stack 1 of 2") && e.contains("stack 2 of 2"),
+            "{e}"
+        );
+    }
+
+    /// Finding 1 of issue 19, reproduced: a study folder holding a secondary capture without
+    /// geometry (Philips' "Exam Summary"), a localizer, a structured report, a MOSAIC and an
+    /// image of another series that cannot be placed reads its volume; each is skipped with
+    /// its reason, counted, and listed.
+    #[test]
+    fn non_volume_objects_are_skipped_counted_and_listed() {
+        let (tmp, files) = series_copy();
+        let want = read_dicom_series(tmp.path(), &DicomSeriesReader::default()).unwrap();
+        let extra = |name: &str, f: &dyn Fn(&mut dicom_object::DefaultDicomObject)| {
+            let dst = tmp.path().join(name);
+            fs::copy(&files[0], &dst).unwrap();
+            edit(&dst, |o| {
+                o.put(DataElement::new(
+                    tags::SERIES_INSTANCE_UID,
+                    VR::UI,
+                    PrimitiveValue::from(format!("2.25.{}", name.len() * 7919)),
+                ));
+                f(o)
+            });
+            dst
+        };
+        let sc = dicom_dictionary_std::uids::SECONDARY_CAPTURE_IMAGE_STORAGE;
+        extra("summary.dcm", &|o| {
+            o.put(DataElement::new(
+                tags::SOP_CLASS_UID,
+                VR::UI,
+                PrimitiveValue::from(sc),
+            ));
+            o.meta_mut().media_storage_sop_class_uid = sc.into();
+            o.remove_element(tags::PIXEL_SPACING);
+            o.remove_element(tags::IMAGE_POSITION_PATIENT);
+        });
+        extra("scout.dcm", &|o| {
+            o.put(DataElement::new(
+                tags::IMAGE_TYPE,
+                VR::CS,
+                PrimitiveValue::from("ORIGINAL\\PRIMARY\\LOCALIZER"),
+            ));
+        });
+        extra("report.dcm", &|o| {
+            o.remove_element(tags::ROWS);
+        });
+        extra("mosaic.dcm", &|o| {
+            o.put(DataElement::new(
+                tags::IMAGE_TYPE,
+                VR::CS,
+                PrimitiveValue::from("ORIGINAL\\PRIMARY\\M\\ND\\MOSAIC"),
+            ));
+        });
+        extra("unplaced.dcm", &|o| {
+            o.remove_element(tags::IMAGE_ORIENTATION_PATIENT);
+        });
+        let got = read_dicom_series(tmp.path(), &DicomSeriesReader::default()).unwrap();
+        assert_eq!(got.geometry, want.geometry);
+        assert!(got.voxels == want.voxels);
+        let note = got.provenance.warnings.join("\n");
+        assert!(
+            note.contains("5 files skipped as no volume slice"),
+            "{note}"
+        );
+        let kinds: Vec<(&str, SkipKind)> = got
+            .provenance
+            .skipped
+            .iter()
+            .map(|s| (s.file.as_str(), s.kind))
+            .collect();
+        assert_eq!(
+            kinds,
+            [
+                ("mosaic.dcm", SkipKind::Mosaic),
+                ("report.dcm", SkipKind::NoImage),
+                ("scout.dcm", SkipKind::Localizer),
+                ("summary.dcm", SkipKind::NotCrossSectional),
+                ("unplaced.dcm", SkipKind::NoGeometry),
+            ]
+        );
+        let summary = got.summary().to_string();
+        assert!(
+            summary.contains("skipped summary.dcm: not a cross-sectional image")
+                && summary.contains("(Secondary Capture Image Storage)"),
+            "{summary}"
+        );
+        // Naming the unplaceable image's series refuses with its problem.
+        let e = read_dicom_series(
+            tmp.path(),
+            &DicomSeriesReader {
+                series_uid: Some(format!("2.25.{}", "unplaced.dcm".len() * 7919)),
+                ..Default::default()
+            },
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("holds no volume") && e.contains("no patient geometry"),
+            "{e}"
+        );
+        // A folder holding only the MOSAIC says so.
+        let only = tempfile::tempdir().unwrap();
+        fs::copy(tmp.path().join("mosaic.dcm"), only.path().join("m.dcm")).unwrap();
+        let e = err(only.path());
+        assert!(e.contains("MOSAIC") && e.contains("dcm2niix"), "{e}");
+    }
+
+    /// Finding 2 of issue 19, reproduced: two series of the same size (two reconstructions of
+    /// one scan) tie under the rule; the tie is refused with both listed and the settings to
+    /// choose with, and naming either reads it.
+    #[test]
+    fn a_tie_between_series_is_refused_and_naming_one_reads_it() {
+        let (tmp, files) = series_copy();
+        let sub = tmp.path().join("bone");
+        fs::create_dir(&sub).unwrap();
+        for f in &files {
+            let dst = sub.join(f.file_name().unwrap());
+            fs::copy(f, &dst).unwrap();
+            edit(&dst, |o| {
+                o.put(DataElement::new(
+                    tags::SERIES_INSTANCE_UID,
+                    VR::UI,
+                    PrimitiveValue::from("2.25.777"),
+                ));
+                o.put(DataElement::new(
+                    tags::SERIES_NUMBER,
+                    VR::IS,
+                    PrimitiveValue::from("3"),
+                ));
+            });
+        }
+        let e = err(tmp.path());
+        assert!(
+            e.contains("2 stacks tie")
+                && e.contains("2.25.777 (series number 3)")
+                && e.contains("ct_series_uid")
+                && e.contains("--series"),
+            "{e}"
+        );
+        let v = read_dicom_series(
+            tmp.path(),
+            &DicomSeriesReader {
+                series_uid: Some("2.25.777".into()),
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        assert_eq!(v.provenance.series_uid.as_deref(), Some("2.25.777"));
+        // A DERIVED copy loses to the ORIGINAL: no tie.
+        for f in fs::read_dir(&sub).unwrap() {
+            edit(&f.unwrap().path(), |o| {
+                o.put(DataElement::new(
+                    tags::IMAGE_TYPE,
+                    VR::CS,
+                    PrimitiveValue::from("DERIVED\\SECONDARY\\AXIAL"),
+                ));
+            });
+        }
+        let v = read_dicom_series(tmp.path(), &DicomSeriesReader::default()).unwrap();
+        assert_ne!(v.provenance.series_uid.as_deref(), Some("2.25.777"));
+        assert!(
+            v.provenance
+                .warnings
+                .iter()
+                .any(|w| w.contains("ORIGINAL before DERIVED")),
+            "{:?}",
+            v.provenance.warnings
         );
     }
 }

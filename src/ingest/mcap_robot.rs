@@ -36,7 +36,7 @@ use serde::Deserialize;
 
 use crate::error::{Error, IoContext, Result};
 use crate::ingest::case::McapTopics;
-use crate::ingest::rtde::{make_sign_continuous, unit_quaternion};
+use crate::ingest::rtde::{canonicalize_rotations, unit_quaternion};
 use crate::ingest::stream::{Column, RobotStream, StreamReader, TimeSource};
 
 /// Largest MCAP record (and chunk) the reader buffers; a corrupt length field beyond this is
@@ -69,7 +69,7 @@ pub const FOXGLOVE_POSE_IN_FRAME: &str = "foxglove.PoseInFrame";
 ///   Samples without one get NaN. When no stamp at all matches, the topics are not on one
 ///   clock, which is an error. When the TCP topic is not in the file the TCP columns stay
 ///   empty (an error with [`Self::require_tcp`]). Rotation `[w, x, y, z]` normalised and
-///   sign-continuous (first `w ≥ 0`), translation metres → mm.
+///   in the one sign convention (`w ≥ 0`, `stream::canonical_wxyz`), translation metres → mm.
 /// * `tf2_msgs/msg/TFMessage` and `TransformStamped` topics: the transform whose
 ///   `child_frame_id` is [`Self::tcp_frame`] is the TCP; without a `tcp_frame`, every message
 ///   must carry exactly one transform.
@@ -886,7 +886,7 @@ impl<'r> State<'r> {
                     ),
                 ));
             }
-            make_sign_continuous(&mut out.tcp_rotation_wxyz);
+            canonicalize_rotations(&mut out.tcp_rotation_wxyz);
         }
         Ok((out, report))
     }

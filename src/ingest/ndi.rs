@@ -977,12 +977,18 @@ mod tests {
     }
 
     #[test]
-    fn quaternion_sign_is_made_continuous() {
+    fn quaternion_sign_follows_the_one_convention() {
+        // The export's first sample has w < 0: every sample comes out with w ≥ 0, as the
+        // same rotation does from every other reader (`stream::canonical_wxyz`).
         let mut s = header(&[(1, "A", 0)], false);
         s.push('\n');
         let q = [0.5f64, 0.5, 0.5, 0.5];
         for f in 0..6u64 {
-            let sign = if (2..5).contains(&f) { -1.0 } else { 1.0 };
+            let sign = if f == 0 || (2..5).contains(&f) {
+                -1.0
+            } else {
+                1.0
+            };
             let pose = format!(
                 "{:.6},{:.6},{:.6},{:.6},1,2,3",
                 sign * q[0],

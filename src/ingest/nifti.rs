@@ -1011,6 +1011,7 @@ pub fn read_nifti(path: &Path, limits: &VolumeLimits) -> Result<Volume> {
             series_uid: None,
             transfer_syntax: None,
             warnings,
+            skipped: Vec::new(),
         },
     })
 }

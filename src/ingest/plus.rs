@@ -350,7 +350,10 @@ fn rigid_from_matrix(m: &[f64; 16], tol: f64) -> std::result::Result<([f64; 4], 
         ));
     }
     let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
-    Ok(([q.w, q.i, q.j, q.k], [m[3], m[7], m[11]]))
+    Ok((
+        crate::ingest::stream::canonical_wxyz([q.w, q.i, q.j, q.k]),
+        [m[3], m[7], m[11]],
+    ))
 }
 
 #[cfg(test)]
@@ -500,7 +503,6 @@ mod tests {
                     PoseStatus::Ok
                 ]
             );
-            let mut prev: Option<[f64; 4]> = None;
             for (k, f) in frames().iter().enumerate() {
                 if !f.ok {
                     assert!(s.rotation_wxyz[k][0].is_nan() && s.translation_mm[k][0].is_nan());
@@ -512,11 +514,7 @@ mod tests {
                 ));
                 assert!(got.angle_to(&f.q) < 1e-9, "frame {k}");
                 assert_eq!(s.translation_mm[k], f.t);
-                if let Some(p) = prev {
-                    let dot: f64 = p.iter().zip(q.iter()).map(|(a, b)| a * b).sum();
-                    assert!(dot >= 0.0, "sign continuity at {k}");
-                }
-                prev = Some(q);
+                assert!(q[0] >= 0.0, "sign convention w ≥ 0 at {k}");
             }
             let probe = log.tool("ProbeToTracker").expect("probe");
             assert_eq!(probe.translation_mm[3], [3.0, 0.0, 0.0]);

@@ -268,9 +268,15 @@ pub fn read_preop_with(
     if dicom.modality.is_none() {
         dicom.modality = Some("CT".into());
     }
-    if let Some(uid) = m.imaging.as_ref().and_then(|i| i.ct_series_uid.clone()) {
-        dicom.series_uid = Some(uid);
+    let choice = m.imaging.clone().unwrap_or_default();
+    if choice.ct_series_uid.is_some() {
+        dicom.series_uid = choice.ct_series_uid.clone();
+        dicom.stack = choice.ct_stack;
     }
+    let mut mr_dicom = options.dicom.clone();
+    mr_dicom.modality = Some("MR".into());
+    mr_dicom.series_uid = choice.mr_series_uid.clone();
+    mr_dicom.stack = choice.mr_stack;
     let (ct, mr) = rayon::join(
         || -> Result<Volume> {
             let mut ct = match (&m.files.ct_dicom, &m.files.ct_nifti) {
@@ -292,10 +298,13 @@ pub fn read_preop_with(
             Ok(ct)
         },
         || -> Result<Option<Volume>> {
-            let Some(rel) = &m.files.mr_nifti else {
-                return Ok(None);
+            let mut mr = match (&m.files.mr_dicom, &m.files.mr_nifti) {
+                (Some(dir), _) => read_dicom_series(&case.path(dir), &mr_dicom)?,
+                (None, Some(nii)) => {
+                    super::nifti::read_nifti(&case.path(nii), &options.dicom.limits)?
+                }
+                (None, None) => return Ok(None),
             };
-            let mut mr = super::nifti::read_nifti(&case.path(rel), &options.dicom.limits)?;
             if mr.modality == Modality::Unknown {
                 mr.modality = Modality::Mr;
             }

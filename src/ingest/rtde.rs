@@ -1809,23 +1809,11 @@ fn tcp_pose(layout: TcpLayout, c: &[f64]) -> std::result::Result<([f64; 4], [f64
     })
 }
 
-/// Makes a quaternion column sign-continuous: the first has `w ≥ 0`, each later one is
-/// negated when its dot product with its predecessor is negative. NaN entries (missing poses)
-/// are passed over without resetting the reference.
-pub(crate) fn make_sign_continuous(q: &mut [[f64; 4]]) {
-    let mut prev: Option<[f64; 4]> = None;
+/// Puts a quaternion column in the one sign convention ([`crate::ingest::stream::canonical_wxyz`]:
+/// `w ≥ 0` per sample). NaN entries (missing poses) pass through.
+pub(crate) fn canonicalize_rotations(q: &mut [[f64; 4]]) {
     for x in q.iter_mut() {
-        if x.iter().any(|v| v.is_nan()) {
-            continue;
-        }
-        let flip = match prev {
-            None => x[0] < 0.0,
-            Some(p) => p[0] * x[0] + p[1] * x[1] + p[2] * x[2] + p[3] * x[3] < 0.0,
-        };
-        if flip {
-            *x = x.map(|v| -v);
-        }
-        prev = Some(*x);
+        *x = crate::ingest::stream::canonical_wxyz(*x);
     }
 }
 
@@ -1945,7 +1933,7 @@ fn assemble(
             out.digital_out.extend_from_slice(&p.dout);
         }
     }
-    make_sign_continuous(&mut out.tcp_rotation_wxyz);
+    canonicalize_rotations(&mut out.tcp_rotation_wxyz);
     Ok(out)
 }
 
@@ -2379,14 +2367,16 @@ mod tests {
         let pi = std::f64::consts::PI;
         let q = quaternion_from_rotvec([0.0, 0.0, pi]);
         assert!(q[0].abs() < 1e-15 && (q[3] - 1.0).abs() < 1e-15);
-        // Crossing π: the rotation vector flips, the quaternion column stays continuous.
+        // Crossing π: the rotation vector flips; both quaternions are put in the one sign
+        // convention (w ≥ 0) and stay the same rotation, 2·10⁻³ rad apart.
         let mut col = vec![
             quaternion_from_rotvec([0.0, 0.0, pi - 1e-3]),
             quaternion_from_rotvec([0.0, 0.0, -(pi - 1e-3)]),
         ];
-        make_sign_continuous(&mut col);
+        canonicalize_rotations(&mut col);
+        assert!(col.iter().all(|q| q[0] >= 0.0));
         let dot: f64 = (0..4).map(|i| col[0][i] * col[1][i]).sum();
-        assert!(dot > 0.999);
+        assert!(dot.abs() > 0.999);
         // The series agrees with `sin_cos` to a few ulps over the whole series range, and
         // meets it at the √10 switch.
         let mut worst = 0.0f64;
@@ -2726,9 +2716,9 @@ mod tests {
         assert!(s.qd_rad_s.is_empty());
         assert_eq!(s.tau_nm, [1.0, 2.0, 1.0, 2.0]);
         assert_eq!(s.tcp_translation_mm[1], [11.0, 20.0, 30.0]);
-        // First w ≥ 0; second sign-continuous (−1 flipped to +1 would be w = 1; dot with the
-        // first decides).
+        // The one sign convention, per sample: w ≥ 0 (qw = −1 becomes the identity's +1).
         assert!(s.tcp_rotation_wxyz[0][0] > 0.0);
+        assert_eq!(s.tcp_rotation_wxyz[1], [1.0, 0.0, 0.0, 0.0]);
         assert_eq!(s.digital_out, [3, 2]);
     }
 

@@ -63,6 +63,17 @@ pub enum TimeSource {
     LogTime,
 }
 
+/// The one quaternion sign convention of every reader, timeline and shard: `w ≥ 0`, and at
+/// `w = 0` the first non-zero of `x, y, z` positive. `q` and `−q` are the same rotation;
+/// choosing per sample (not by continuity from a stream's first sample) gives the same
+/// rotation the same four numbers whatever the reader, the source's own sign or the samples
+/// before it. Interpolation takes the short arc itself ([`crate::align::query`]). NaN passes
+/// through.
+pub fn canonical_wxyz(q: [f64; 4]) -> [f64; 4] {
+    let lead = q.iter().copied().find(|&v| v != 0.0).unwrap_or(0.0);
+    if lead < 0.0 { q.map(|v| -v) } else { q }
+}
+
 /// One tracked tool: column-oriented pose samples in the tracker's clock.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct PoseStream {
@@ -74,8 +85,8 @@ pub struct PoseStream {
     pub counter: Vec<u64>,
     /// Per-sample status.
     pub status: Vec<PoseStatus>,
-    /// Rotation `tracker_from_tool` as a unit quaternion `[w, x, y, z]`, normalised and
-    /// sign-continuous along the stream; NaN where the status has no pose.
+    /// Rotation `tracker_from_tool` as a unit quaternion `[w, x, y, z]`, normalised, in the
+    /// one sign convention of [`canonical_wxyz`]; NaN where the status has no pose.
     pub rotation_wxyz: Vec<[f64; 4]>,
     /// Translation `tracker_from_tool`, mm; NaN where the status has no pose.
     pub translation_mm: Vec<[f64; 3]>,
@@ -220,4 +231,23 @@ pub trait StreamReader {
     type Output;
     /// Reads `path` completely, streaming, and validates every record.
     fn read(&self, path: &Path) -> Result<Self::Output>;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::canonical_wxyz;
+
+    #[test]
+    fn one_sign_per_rotation() {
+        let q = [0.5, -0.5, 0.5, 0.5];
+        assert_eq!(canonical_wxyz(q), q);
+        assert_eq!(canonical_wxyz(q.map(|v: f64| -v)), q);
+        // w = 0 (a half turn): the first non-zero of x, y, z decides.
+        assert_eq!(canonical_wxyz([0.0, 0.0, -1.0, 0.0]), [0.0, 0.0, 1.0, 0.0]);
+        assert_eq!(
+            canonical_wxyz([-0.0, 0.6, -0.8, 0.0]),
+            [-0.0, 0.6, -0.8, 0.0]
+        );
+        assert!(canonical_wxyz([f64::NAN; 4])[0].is_nan());
+    }
 }

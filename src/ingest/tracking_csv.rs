@@ -663,12 +663,11 @@ pub(crate) struct Sample {
     pub rms: f32,
 }
 
-/// Accumulates one tool's stream, validating order and poses and keeping the quaternion
-/// sign continuous.
+/// Accumulates one tool's stream, validating order and poses, with quaternions in the one
+/// sign convention (`stream::canonical_wxyz`).
 pub(crate) struct StreamBuilder {
     /// The stream so far.
     pub stream: PoseStream,
-    prev_q: Option<[f64; 4]>,
     last_counter: Option<u64>,
     last_t: Option<i64>,
 }
@@ -678,7 +677,6 @@ impl StreamBuilder {
     pub fn new(name: &str) -> Self {
         StreamBuilder {
             stream: PoseStream::new(name),
-            prev_q: None,
             last_counter: None,
             last_t: None,
         }
@@ -762,15 +760,10 @@ impl StreamBuilder {
                     ),
                 ));
             }
-            let mut q = s.q.map(|x| x / n);
-            if let Some(p) = self.prev_q {
-                let dot: f64 = q.iter().zip(p.iter()).map(|(a, b)| a * b).sum();
-                if dot < 0.0 {
-                    q = q.map(|x| -x);
-                }
-            }
-            self.prev_q = Some(q);
-            (q, s.t)
+            (
+                crate::ingest::stream::canonical_wxyz(s.q.map(|x| x / n)),
+                s.t,
+            )
         } else {
             ([f64::NAN; 4], [f64::NAN; 3])
         };

@@ -61,6 +61,20 @@ pub struct Provenance {
     pub transfer_syntax: Option<String>,
     /// What the reader noticed and accepted (e.g. "sform_code 0: qform used").
     pub warnings: Vec<String>,
+    /// Objects of the DICOM folder that are no slice of the volume, and why.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub skipped: Vec<SkippedSummary>,
+}
+
+/// An object of a DICOM folder that was not read as a slice (for `inspect` and `volume`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SkippedSummary {
+    /// The file, relative to the folder.
+    pub file: String,
+    /// Why it was skipped.
+    pub kind: super::dicom::SkipKind,
+    /// Its SOP class name (standard name, else the UID), when it is DICOM.
+    pub sop_class: Option<String>,
 }
 
 /// A scalar volume: `f32` voxels in physical units, i fastest, then j, then k.
@@ -175,6 +189,7 @@ impl Volume {
             series_uid: self.provenance.series_uid.clone(),
             transfer_syntax: self.provenance.transfer_syntax.clone(),
             warnings: self.provenance.warnings.clone(),
+            skipped: self.provenance.skipped.clone(),
         }
     }
 }
@@ -202,6 +217,9 @@ pub struct VolumeSummary {
     pub transfer_syntax: Option<String>,
     /// What the reader noticed.
     pub warnings: Vec<String>,
+    /// Objects of the DICOM folder that were not read as slices, and why.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub skipped: Vec<SkippedSummary>,
 }
 
 impl std::fmt::Display for VolumeSummary {
@@ -237,6 +255,26 @@ impl std::fmt::Display for VolumeSummary {
         }
         for w in &self.warnings {
             writeln!(f, "  warning: {w}")?;
+        }
+        const LISTED: usize = 50;
+        for s in self.skipped.iter().take(LISTED) {
+            writeln!(
+                f,
+                "  skipped {}: {}{}",
+                s.file,
+                s.kind.label(),
+                s.sop_class
+                    .as_deref()
+                    .map(|c| format!(" ({c})"))
+                    .unwrap_or_default()
+            )?;
+        }
+        if self.skipped.len() > LISTED {
+            writeln!(
+                f,
+                "  … and {} more skipped (--json lists all)",
+                self.skipped.len() - LISTED
+            )?;
         }
         Ok(())
     }

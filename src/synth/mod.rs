@@ -659,6 +659,7 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
             ct_dicom: images.then(|| layout::CT_DICOM.into()),
             ct_nifti: images.then(|| layout::CT_NIFTI.into()),
             mr_nifti: images.then(|| layout::MR_NIFTI.into()),
+            mr_dicom: None,
             plan: layout::PLAN.into(),
             registration: layout::REGISTRATION.into(),
             tracking: layout::TRACKING.into(),

@@ -425,6 +425,7 @@ fn bench_volume() -> Volume {
             series_uid: None,
             transfer_syntax: None,
             warnings: Vec::new(),
+            skipped: Vec::new(),
         },
     }
 }
@@ -511,6 +512,7 @@ mod tests {
                 series_uid: None,
                 transfer_syntax: None,
                 warnings: Vec::new(),
+                skipped: Vec::new(),
             },
         }
     }

@@ -842,6 +842,7 @@ pub(crate) mod testkit {
                 series_uid: None,
                 transfer_syntax: None,
                 warnings: Vec::new(),
+                skipped: Vec::new(),
             },
         };
         (anatomy, plan, ct)
