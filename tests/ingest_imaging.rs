@@ -296,3 +296,111 @@ fn an_mr_without_ct_from_mr_is_reported_unregistered() {
         r.stderr
     );
 }
+
+/// Issue 19, finding 9: the MR as a DICOM series (`files.mr_dicom`), read by the CT's rules
+/// (with modality MR preferred), gives the MR NIfTI's volume: the same grid and affine, and
+/// values within half a stored step. A folder that also holds a CT series reads the MR.
+#[test]
+fn an_mr_dicom_series_reads_like_the_mr_nifti() {
+    let tmp = tempdir();
+    copy_dir(&fixture(), tmp.path());
+    let nii = read_nifti(
+        &tmp.path().join("imaging/mr.nii.gz"),
+        &VolumeLimits::default(),
+    )
+    .unwrap();
+    let (lo, hi) = nii.value_range().unwrap();
+    let slope = f64::from(hi - lo) / 4095.0;
+    let stored: Vec<u16> = nii
+        .voxels
+        .iter()
+        .map(|&v| ((f64::from(v) - f64::from(lo)) / slope).round() as u16)
+        .collect();
+    let identity = synth::dicom_write::DicomIdentity::synthetic(7);
+    let dir = tmp.path().join("imaging/mr_dicom");
+    synth::dicom_write::write_series(
+        &dir.join("mr"),
+        &synth::dicom_write::SeriesSpec {
+            geometry: &nii.geometry,
+            stored: &stored,
+            bits_stored: 12,
+            rescale_slope: slope,
+            rescale_intercept: f64::from(lo),
+            window_center: 0.0,
+            window_width: 1000.0,
+            modality: "MR",
+            identity: &identity,
+            seed: 7,
+            kvp: 0.0,
+            manufacturer: "ACME Medical",
+            model: "Synthia MR",
+        },
+    )
+    .unwrap();
+    // The CT series beside it: the rule prefers modality MR for the MR.
+    copy_dir(&tmp.path().join("imaging/ct_dicom"), &dir.join("ct"));
+    let toml = tmp.path().join("case.toml");
+    let text = fs::read_to_string(&toml).unwrap();
+    assert!(text.contains("mr_nifti = \"imaging/mr.nii.gz\""));
+    fs::write(
+        &toml,
+        text.replace(
+            "mr_nifti = \"imaging/mr.nii.gz\"",
+            "mr_dicom = \"imaging/mr_dicom\"",
+        ),
+    )
+    .unwrap();
+    let p = read_preop(&Case::open(tmp.path()).unwrap(), &PreopOptions::default()).unwrap();
+    let mr = p.mr.unwrap();
+    assert_eq!(mr.modality, Modality::Mr);
+    assert_eq!(mr.provenance.format, VolumeFormat::Dicom);
+    assert_eq!(p.mr_status, MrStatus::Registered);
+    assert_eq!(mr.geometry.dims, nii.geometry.dims);
+    // The same grid, perhaps re-indexed (the series is sorted along the slice normal, and
+    // a NIfTI may step the other way): nii⁻¹ · mr is a signed permutation with an integer
+    // shift, and each voxel is compared with the NIfTI's at the same position.
+    let m = nii.lps_from_index().try_inverse().unwrap() * mr.lps_from_index();
+    let off = (m - m.map(f64::round)).abs().max();
+    assert!(off < 1e-4, "not the NIfTI's grid (off by {off} voxel): {m}");
+    let m = m.map(f64::round);
+    let [ni, nj, nk] = mr.dims();
+    let mut worst = 0f64;
+    for k in 0..nk {
+        for j in 0..nj {
+            for i in 0..ni {
+                let q = m * nalgebra::Vector4::new(i as f64, j as f64, k as f64, 1.0);
+                let b = nii.at(q[0] as usize, q[1] as usize, q[2] as usize);
+                worst = worst.max(f64::from(mr.at(i, j, k) - b).abs());
+            }
+        }
+    }
+    assert!(
+        worst <= slope / 2.0 + 1e-3,
+        "values off by {worst} (step {slope})"
+    );
+    assert!(
+        mr.provenance
+            .warnings
+            .iter()
+            .any(|w| w.contains("modality MR")),
+        "{:?}",
+        mr.provenance.warnings
+    );
+    // inspect shows it.
+    let r = arthrocut(&["inspect", tmp.path().to_str().unwrap(), "--json"]);
+    assert!(r.ok, "{}", r.stderr);
+    let v: Value = serde_json::from_str(&r.stdout).unwrap();
+    assert_eq!(v["volumes"][1]["format"], "dicom");
+    assert_eq!(v["volumes"][1]["modality"], "mr");
+    // Naming a stack without its series is refused by the contract.
+    fs::write(
+        &toml,
+        fs::read_to_string(&toml).unwrap() + "\n[imaging]\nmr_stack = 1\n",
+    )
+    .unwrap();
+    let e = Case::open(tmp.path()).unwrap_err().to_string();
+    assert!(
+        e.contains("imaging.mr_stack needs imaging.mr_series_uid"),
+        "{e}"
+    );
+}

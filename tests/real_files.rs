@@ -518,18 +518,18 @@ fn real_ct_series_read_as_pydicom_reads_them() {
 }
 
 /// dcm2niix's transfer-syntax set (dcm_qa_ts: one Siemens MOSAIC image stored nine ways):
-/// every file the reader decodes (explicit/implicit little endian, big endian, RLE, JPEG
-/// lossless by two encoders, JPEG 2000) equals dcm2niix's reference voxel for voxel. The
-/// reader keeps the mosaic as one 384×384 plane today: the 64×64 tile `k` (row-major, 6 per
-/// row) is the reference's slice `k`; a demosaiced 64×64×35 volume is compared directly.
+/// every file unpacks to the 64×64×35 volume that equals dcm2niix's reference voxel for voxel,
+/// with its affine within 1e-4 mm (finding 4: the MOSAIC is unpacked, not read as one
+/// 384×384 plane): explicit/implicit little endian, big endian, deflate, JPEG lossless by two
+/// encoders, JPEG-LS lossless and near-lossless (finding 5, with the `jpeg-ls` feature) and
+/// JPEG 2000.
 #[test]
 fn dcm_qa_ts_transfer_syntaxes_match_the_dcm2niix_reference() {
     let root = data("dicom/dcm_qa_ts");
     let reference = values("nifti", &[root.join("Ref/1.nii")]);
     assert_eq!(reference.dims, [64, 64, 35]);
-    let [n, _, slices] = reference.dims;
-    let ref_at = |x: usize, y: usize, k: usize| reference.voxels[x + n * (y + n * k)];
-    for (file, ts) in [
+    let want_affine = reference.lps_from_index.unwrap();
+    let mut files = vec![
         ("1.dcm", "1.2.840.10008.1.2.1"),
         ("2.dcm", "1.2.840.10008.1.2"),
         ("3.dcm", "1.2.840.10008.1.2.2"),
@@ -537,7 +537,16 @@ fn dcm_qa_ts_transfer_syntaxes_match_the_dcm2niix_reference() {
         ("5.dcm", "1.2.840.10008.1.2.4.70"),
         ("6.dcm", "1.2.840.10008.1.2.4.70"),
         ("9.dcm", "1.2.840.10008.1.2.4.90"),
-    ] {
+    ];
+    // Two JPEG-LS lossless encoders (near-lossless is CT1_JLSN's, below).
+    let jpeg_ls = [
+        ("7.dcm", "1.2.840.10008.1.2.4.80"),
+        ("8.dcm", "1.2.840.10008.1.2.4.80"),
+    ];
+    if cfg!(feature = "jpeg-ls") {
+        files.extend(jpeg_ls);
+    }
+    for (file, ts) in files {
         let tmp = tempdir();
         std::fs::copy(root.join("In").join(file), tmp.path().join(file)).unwrap();
         let vol = read_dicom_series(tmp.path(), &DicomSeriesReader::default())
@@ -547,36 +556,338 @@ fn dcm_qa_ts_transfer_syntaxes_match_the_dcm2niix_reference() {
             Some(ts),
             "{file}"
         );
-        let mut differing = 0usize;
-        match vol.dims() {
-            [384, 384, 1] => {
-                for k in 0..slices {
-                    let (tr, tc) = (k / 6, k % 6);
-                    for y in 0..n {
-                        for x in 0..n {
-                            if vol.at(tc * n + x, tr * n + y, 0) != ref_at(x, y, k) {
-                                differing += 1;
-                            }
-                        }
-                    }
-                }
-            }
-            [64, 64, 35] => {
-                for k in 0..slices {
-                    for y in 0..n {
-                        for x in 0..n {
-                            if vol.at(x, y, k) != ref_at(x, y, k) {
-                                differing += 1;
-                            }
-                        }
-                    }
-                }
-            }
-            other => panic!("{file}: unexpected dims {other:?}"),
-        }
+        assert_eq!(vol.dims(), [64, 64, 35], "{file}: the MOSAIC unpacks");
+        let differing = vol
+            .voxels
+            .iter()
+            .zip(&reference.voxels)
+            .filter(|(a, b)| a != b)
+            .count();
+        let d = (vol.lps_from_index() - want_affine).abs().max();
         assert_eq!(differing, 0, "{file}: voxels differ from dcm2niix's");
-        eprintln!("{file} ({ts}): {:?}, = dcm2niix reference", vol.dims());
+        assert!(d < 1e-4, "{file}: affine off by {d} mm");
+        eprintln!("{file} ({ts}): = dcm2niix reference, affine Δ {d:.1e} mm");
     }
+    if !cfg!(feature = "jpeg-ls") {
+        for (file, ts) in jpeg_ls {
+            let tmp = tempdir();
+            std::fs::copy(root.join("In").join(file), tmp.path().join(file)).unwrap();
+            let e = read_dicom_series(tmp.path(), &DicomSeriesReader::default())
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(ts) && e.contains("--features jpeg-ls"), "{e}");
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// DICOM: issue 19's findings on real files
+// ---------------------------------------------------------------------------------------
+
+fn series_uid_of(file: &Path) -> String {
+    let mut r = DicomSeriesReader::default();
+    r.series_uid = None;
+    let tmp = tempdir();
+    std::fs::copy(file, tmp.path().join("x.dcm")).unwrap();
+    read_dicom_series(tmp.path(), &r)
+        .unwrap()
+        .provenance
+        .series_uid
+        .unwrap()
+}
+
+/// Findings 1 and 2: a Philips CT study as exported (dcm_qa_ct S21570) holds a localizer, four
+/// Secondary Captures (survey images and an RGB dose report without geometry) and three
+/// DICOMDIR-like directory files beside two reconstructions of one scan. The two
+/// reconstructions tie (same size, six slices): refused with both listed and the settings to
+/// choose with. Named, each reads as pydicom reads it, and every other object is skipped,
+/// counted and listed with its reason.
+#[test]
+fn a_pacs_study_folder_skips_its_non_volume_objects_and_refuses_the_tie() {
+    let dir = data("dicom/dcm_qa_ct_philips_S21570");
+    let e = read_dicom_series(&dir, &DicomSeriesReader::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("2 stacks tie")
+            && e.contains("series number 202")
+            && e.contains("series number 203")
+            && e.contains("ct_series_uid"),
+        "{e}"
+    );
+    for sub in ["S2020", "S2030"] {
+        let files = dicom_files(&dir.join(sub));
+        let uid = series_uid_of(&files[0]);
+        let vol = read_dicom_series(
+            &dir,
+            &DicomSeriesReader {
+                series_uid: Some(uid),
+                ..Default::default()
+            },
+        )
+        .unwrap_or_else(|e| panic!("{sub}: {e}"));
+        assert_same_as_pydicom(sub, &vol, &values("dicom", &files));
+        let skipped: Vec<(String, String)> = vol
+            .provenance
+            .skipped
+            .iter()
+            .map(|s| (s.file.clone(), format!("{:?}", s.kind)))
+            .collect();
+        let want: Vec<(String, String)> = [
+            ("DIRFILE", "Dicomdir"),
+            ("S1000/DIRFILE", "Dicomdir"),
+            ("S1000/I10", "Localizer"),
+            ("S4010/DIRFILE", "Dicomdir"),
+            ("S4010/I10", "NotCrossSectional"),
+            ("S4010/I20", "NotCrossSectional"),
+            ("S4010/I30", "NotCrossSectional"),
+            ("S4010/I50", "NotCrossSectional"),
+        ]
+        .iter()
+        .map(|(a, b)| (a.to_string(), b.to_string()))
+        .collect();
+        assert_eq!(skipped, want, "{sub}");
+        let note = vol.provenance.warnings.join("\n");
+        assert!(
+            note.contains(
+                "8 files skipped as no volume slice: 3 DICOMDIR, 4 not a cross-sectional image"
+            ),
+            "{note}"
+        );
+        assert!(
+            vol.summary()
+                .to_string()
+                .contains("skipped S4010/I50: not a cross-sectional image (secondary capture, …) (Secondary Capture Image Storage)")
+        );
+    }
+}
+
+/// The reference's values at `vol`'s voxels, by world position: `reference⁻¹ · vol` must be
+/// a signed permutation with an integer shift (the same grid, perhaps flipped or reordered,
+/// as dcm2niix reorders slices), checked within 1e-4 voxel.
+fn reference_at_our_voxels(what: &str, vol: &Volume, reference: &Values) -> Vec<f32> {
+    let m = reference.lps_from_index.unwrap().try_inverse().unwrap() * vol.lps_from_index();
+    let off = (m - m.map(f64::round)).abs().max();
+    assert!(
+        off < 1e-4,
+        "{what}: not the reference's grid (off by {off} voxel): {m}"
+    );
+    let m = m.map(f64::round);
+    let [ni, nj, nk] = vol.dims();
+    let [ri, rj, rk] = reference.dims;
+    let mut out = Vec::with_capacity(ni * nj * nk);
+    for k in 0..nk {
+        for j in 0..nj {
+            for i in 0..ni {
+                let p = m * nalgebra::Vector4::new(i as f64, j as f64, k as f64, 1.0);
+                let (x, y, z) = (p[0] as usize, p[1] as usize, p[2] as usize);
+                assert!(
+                    x < ri && y < rj && z < rk,
+                    "{what}: voxel outside the reference"
+                );
+                out.push(reference.voxels[x + ri * (y + rj * z)]);
+            }
+        }
+    }
+    out
+}
+
+/// The Philips sidecar's slopes: `(RescaleSlope, MR private ScaleSlope)`.
+fn philips_slopes(json: &Path) -> (f64, f64) {
+    let j: Value = serde_json::from_slice(&std::fs::read(json).unwrap()).unwrap();
+    (
+        j["PhilipsRescaleSlope"].as_f64().unwrap(),
+        j["PhilipsScaleSlope"].as_f64().unwrap(),
+    )
+}
+
+/// Finding 3: Philips' enhanced B0-map MR (dcm_qa_enh IM_0027_fMAP: 64 frames, a magnitude
+/// and a field map at the same 32 positions) splits into two stacks by frame type and
+/// dimension index. The rule reads the magnitude; stack 1 is the field map. Both match
+/// dcm2niix's references: the field map in Hz within 0.01 Hz, the magnitude up to dcm2niix's
+/// "precise float" factor 1/(RescaleSlope · ScaleSlope) from its own sidecar; each voxel is
+/// compared with the reference's voxel at the same position (the grids agree within 1e-4
+/// voxel).
+#[test]
+fn a_philips_enhanced_b0_map_splits_into_magnitude_and_field_map() {
+    let root = data("dicom/dcm_qa_enh_philips_fmap");
+    let dir = root.join("In/Philips");
+    let magnitude = read_dicom_series(&dir, &DicomSeriesReader::default()).unwrap();
+    assert_eq!(magnitude.dims(), [64, 64, 32]);
+    let note = magnitude.provenance.warnings.join("\n");
+    assert!(
+        note.contains("stack 2 of 2") && note.contains("MAGNITUDE"),
+        "{note}"
+    );
+    let e1 = values("nifti", &[root.join("Ref/Philips_WIP_B0_NS_801_e1.nii")]);
+    let (rs, ss) = philips_slopes(&root.join("Ref/Philips_WIP_B0_NS_801_e1.json"));
+    let factor = 1.0 / (rs * ss);
+    let peak = e1.voxels.iter().copied().fold(0f32, f32::max) as f64;
+    let e1_here = reference_at_our_voxels("magnitude", &magnitude, &e1);
+    let worst = magnitude
+        .voxels
+        .iter()
+        .zip(&e1_here)
+        .map(|(&a, &b)| (f64::from(a) * factor - f64::from(b)).abs())
+        .fold(0.0, f64::max);
+    assert!(worst / peak < 1e-4, "magnitude off by {worst} of {peak}");
+    let uid = magnitude.provenance.series_uid.clone();
+    let map = read_dicom_series(
+        &dir,
+        &DicomSeriesReader {
+            series_uid: uid,
+            stack: Some(1),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let e2 = values(
+        "nifti",
+        &[root.join("Ref/Philips_WIP_B0_NS_801_e2_fieldmaphz.nii")],
+    );
+    let e2_here = reference_at_our_voxels("field map", &map, &e2);
+    let worst = map
+        .voxels
+        .iter()
+        .zip(&e2_here)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(worst < 0.01, "field map off by {worst} Hz");
+    eprintln!(
+        "fMAP: magnitude rel Δ {:.1e}, field map Δ {worst} Hz",
+        worst / peak as f32
+    );
+}
+
+/// Finding 4: two MOSAIC time points of one series (dcm_qa axasc35) unpack to two 64×64×35
+/// stacks that tie (refused, both listed); the first named equals the reference's first
+/// volume.
+#[test]
+fn a_mosaic_time_series_unpacks_and_its_time_points_tie() {
+    let root = data("dicom/dcm_qa_siemens_mosaic_axasc35");
+    let dir = root.join("In");
+    let e = read_dicom_series(&dir, &DicomSeriesReader::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("2 stacks tie")
+            && e.contains("mosaic instance 1")
+            && e.contains("mosaic instance 2"),
+        "{e}"
+    );
+    let files = {
+        let mut v = Vec::new();
+        let mut stack = vec![dir.clone()];
+        while let Some(d) = stack.pop() {
+            for entry in std::fs::read_dir(&d).unwrap() {
+                let p = entry.unwrap().path();
+                if p.is_dir() {
+                    stack.push(p);
+                } else if p.file_name().unwrap().to_string_lossy().starts_with("MR.") {
+                    v.push(p);
+                }
+            }
+        }
+        v.sort();
+        v
+    };
+    let uid = series_uid_of(&files[0]);
+    let first = read_dicom_series(
+        &dir,
+        &DicomSeriesReader {
+            series_uid: Some(uid),
+            stack: Some(1),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(first.dims(), [64, 64, 35]);
+    let (ok, text) = run_python(
+        "real_dicom_values.py",
+        &[
+            "nifti4d".as_ref(),
+            root.join("Ref/ax_asc_35sl_6.nii").as_os_str(),
+        ],
+    );
+    assert!(ok, "{text}");
+    let want: Value = serde_json::from_str(text.trim()).unwrap();
+    let sum: f64 = first.voxels.iter().map(|&v| f64::from(v)).sum();
+    assert_eq!(sum, want["first_volume_sum"].as_f64().unwrap());
+    let lps: Vec<Vec<f64>> = want["lps_from_index"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(f64s)
+        .collect();
+    let d = (first.lps_from_index() - nalgebra::Matrix4::from_fn(|i, j| lps[i][j]))
+        .abs()
+        .max();
+    assert!(d < 1e-4, "affine off by {d} mm");
+}
+
+/// Finding 5: JPEG-LS CT and MR. pydicom's MR_small as JPEG-LS lossless equals the
+/// uncompressed file; pylibjpeg-data's CT1 as JPEG-LS near-lossless equals pydicom's decode
+/// of the same file (pyjpegls, CharLS's Python binding).
+#[test]
+fn jpeg_ls_ct_and_mr_decode_as_pydicom_decodes_them() {
+    let lossless = data("dicom/pydicom_mr_small/MR_small_jpeg_ls_lossless.dcm");
+    let near = data("dicom/jpeg_ls/pylibjpeg-data/CT1_JLSN.dcm");
+    for (file, reference) in [
+        (
+            lossless.clone(),
+            data("dicom/pydicom_mr_small/MR_small.dcm"),
+        ),
+        (near.clone(), near.clone()),
+    ] {
+        let tmp = tempdir();
+        std::fs::copy(&file, tmp.path().join("x.dcm")).unwrap();
+        let got = read_dicom_series(tmp.path(), &DicomSeriesReader::default());
+        if cfg!(feature = "jpeg-ls") {
+            let vol = got.unwrap_or_else(|e| panic!("{}: {e}", file.display()));
+            assert_same_as_pydicom(
+                &file.display().to_string(),
+                &vol,
+                &values("dicom", &[reference]),
+            );
+        } else {
+            let e = got.unwrap_err().to_string();
+            assert!(e.contains("--features jpeg-ls"), "{e}");
+        }
+    }
+}
+
+/// Elements stored with VR UN (pydicom-data's explicit_VR-UN.dcm, a JPEG 2000 CT whose
+/// attributes are all UN) read as their dictionary VR: PixelSpacing 0.859375, not the ASCII
+/// codes of its digits; the values equal pydicom's.
+#[test]
+fn un_elements_read_as_their_dictionary_vr() {
+    let dir = data("dicom/pydicom_un");
+    let vol = read_dicom_series(&dir, &DicomSeriesReader::default()).unwrap();
+    assert_eq!(vol.geometry.spacing_mm()[0], 0.859375);
+    assert_same_as_pydicom(
+        "explicit_VR-UN",
+        &vol,
+        &values("dicom", &[dir.join("explicit_VR-UN.dcm")]),
+    );
+}
+
+/// An enhanced MR without functional groups (pydicom-data's emri_small) cannot place its
+/// frames: refused, naming the sequence, when it is the series read.
+#[test]
+fn frames_without_positions_are_refused_when_read() {
+    let tmp = tempdir();
+    std::fs::copy(
+        data("dicom/jpeg_ls/pydicom-data/emri_small.dcm"),
+        tmp.path().join("x.dcm"),
+    )
+    .unwrap();
+    let e = read_dicom_series(tmp.path(), &DicomSeriesReader::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("(5200,9230)") && e.contains("10 frames but 0 per-frame functional group items"),
+        "{e}"
+    );
 }
 
 // ---------------------------------------------------------------------------------------

@@ -1104,6 +1104,19 @@ fn choose<'a>(
         }
     };
     if c.is_empty() {
+        // Only images that cannot be placed: the first one's problem is the answer.
+        if let Some(bad) = scan.skipped.iter().find(|s| s.kind == SkipKind::NoGeometry)
+            && let Some((record, message)) = bad.problem.clone()
+        {
+            return Err(Error::AtRecord {
+                path: bad.path.clone(),
+                record,
+                message: format!(
+                    "{message} (no other volume in the folder{})",
+                    skipped_note()
+                ),
+            });
+        }
         return Err(Error::invalid(
             dir,
             format!("no DICOM volume found{}.{}", skipped_note(), mosaic_hint()),

@@ -11,7 +11,7 @@ and OUT.json: {"dims": [i, j, k], "lps_from_index": 4x4 or null, ...}.
 k = slice; the affine from ImageOrientationPatient, ImagePositionPatient and PixelSpacing, the
 slice step from the first to the second slice position (or the normal, 1 mm, for one slice).
 
-`nifti`: dcm2niix writes RAS with the DICOM rows reversed (j = rows − 1 − row), so its voxel
+`nifti`: the affine is the reference's, brought to this layout and to LPS. dcm2niix writes RAS with the DICOM rows reversed (j = rows − 1 − row), so its voxel
 (x, J, k) is DICOM column x, row rows − 1 − J of slice k; this undoes that flip, giving
 i = column, j = row, k = slice as for `dicom`.
 """
@@ -64,12 +64,40 @@ def nifti(out, ref):
     a = a[:, ::-1, :]  # J → DICOM row
     vol = np.transpose(a, (2, 1, 0))  # (k, row, col)
     vol.astype("<f4").tofile(out + ".f32")
-    info = {"dims": [int(a.shape[0]), int(a.shape[1]), int(a.shape[2])], "lps_from_index": None}
+    # LPS from (i, j = rows − 1 − J, k): undo the row flip, then RAS → LPS.
+    rows = a.shape[1]
+    flip = np.eye(4)
+    flip[1, 1] = -1.0
+    flip[1, 3] = rows - 1
+    lps = np.diag([-1.0, -1.0, 1.0, 1.0]) @ img.affine @ flip
+    info = {
+        "dims": [int(a.shape[0]), int(a.shape[1]), int(a.shape[2])],
+        "lps_from_index": lps.tolist(),
+    }
     with open(out + ".json", "w") as fh:
         json.dump(info, fh)
 
 
+def nifti4d(ref):
+    """The first volume of a 4-D reference: its voxel sum (in DICOM order, the sum does not
+    depend on it) and its LPS affine in the crate's layout; printed as JSON."""
+    import nibabel as nib
+
+    img = nib.load(ref)
+    a = np.asanyarray(img.dataobj[..., 0]).astype(np.float64)
+    a = a * float(img.dataobj.slope) + float(img.dataobj.inter)
+    rows = a.shape[1]
+    flip = np.eye(4)
+    flip[1, 1] = -1.0
+    flip[1, 3] = rows - 1
+    lps = np.diag([-1.0, -1.0, 1.0, 1.0]) @ img.affine @ flip
+    print(json.dumps({"first_volume_sum": float(a.sum()), "lps_from_index": lps.tolist()}))
+
+
 def main():
+    if sys.argv[1] == "nifti4d":
+        nifti4d(sys.argv[2])
+        return
     kind, out, *files = sys.argv[1:]
     if kind == "dicom":
         dicom(out, files)
