@@ -585,11 +585,9 @@ fn dcm_qa_ts_transfer_syntaxes_match_the_dcm2niix_reference() {
 // ---------------------------------------------------------------------------------------
 
 fn series_uid_of(file: &Path) -> String {
-    let mut r = DicomSeriesReader::default();
-    r.series_uid = None;
     let tmp = tempdir();
     std::fs::copy(file, tmp.path().join("x.dcm")).unwrap();
-    read_dicom_series(tmp.path(), &r)
+    read_dicom_series(tmp.path(), &DicomSeriesReader::default())
         .unwrap()
         .provenance
         .series_uid

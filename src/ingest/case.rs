@@ -313,8 +313,12 @@ impl ClockHints {
 pub struct RobotInfo {
     /// Robot model, e.g. `UR5e`.
     pub model: String,
-    /// Layout of `files.robot_csv`: `ur_rtde` (or a vendor column map, later).
+    /// Layout of `files.robot_csv`: `ur_rtde` or `libfranka`.
     pub csv_format: String,
+    /// The CSV's delimiter when it is not the preset's (`ur_rtde`: a space, `libfranka`: a
+    /// comma), e.g. `","` for a UR recorder CSV written comma-separated.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub csv_delimiter: Option<String>,
     /// Number of joints.
     pub joints: usize,
 }

@@ -134,7 +134,7 @@ pub fn read_streams(case: &Case) -> Result<Streams> {
                     let Some(rel) = &m.files.robot_csv else {
                         return Ok(None);
                     };
-                    let reader = match m.robot.csv_format.as_str() {
+                    let mut reader = match m.robot.csv_format.as_str() {
                         "ur_rtde" => RtdeCsvReader::ur_rtde(),
                         "libfranka" => RtdeCsvReader::new(super::rtde::ColumnMap::libfranka()),
                         other => {
@@ -146,6 +146,15 @@ pub fn read_streams(case: &Case) -> Result<Streams> {
                             ));
                         }
                     };
+                    if let Some(d) = &m.robot.csv_delimiter {
+                        reader.column_map.delimiter = super::rtde::Delimiter::try_from(d.clone())
+                            .map_err(|e| {
+                            Error::invalid(
+                                case.path("case.toml"),
+                                format!("robot.csv_delimiter: {e}"),
+                            )
+                        })?;
+                    }
                     reader.read(&case.path(rel)).map(Some)
                 },
             )

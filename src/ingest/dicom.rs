@@ -945,7 +945,11 @@ fn mosaic_slices(
         return skip();
     };
     let per_row = (f64::from(n).sqrt().ceil()) as u32;
-    if n == 0 || per_row == 0 || frame.rows % per_row != 0 || frame.columns % per_row != 0 {
+    if n == 0
+        || per_row == 0
+        || !frame.rows.is_multiple_of(per_row)
+        || !frame.columns.is_multiple_of(per_row)
+    {
         return skip();
     }
     let (tile_rows, tile_columns) = (frame.rows / per_row, frame.columns / per_row);

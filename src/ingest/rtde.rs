@@ -557,8 +557,27 @@ impl Plan {
                 (Some(_), Some(_)) => Err(format!("column `{name}` appears twice in the header")),
             }
         };
+        // A header that stays one cell but holds another delimiter: say so, since "missing
+        // column" alone hides that the file is, say, comma-separated under the space preset.
+        let other_delimiter = match names.as_slice() {
+            [one] => [b',', b';', b'\t', b' ']
+                .into_iter()
+                .find(|&d| d != delim && one.as_bytes().contains(&d)),
+            _ => None,
+        };
         let required = |name: &str| -> std::result::Result<usize, String> {
-            find(name)?.ok_or_else(|| format!("missing required column `{name}`"))
+            find(name)?.ok_or_else(|| match other_delimiter {
+                Some(d) => format!(
+                    "missing required column `{name}`: the header is one cell holding {:?}, so \
+                     the file is delimited by {:?}, not by {:?}; set `csv_delimiter = {:?}` \
+                     under [robot] in case.toml (or `delimiter` in the column map)",
+                    d as char,
+                    d as char,
+                    delim as char,
+                    (d as char).to_string()
+                ),
+                None => format!("missing required column `{name}`"),
+            })
         };
         // Columns of an optional group: all present, none present (→ None), or an error.
         let group = |what: &str,
@@ -2534,6 +2553,16 @@ mod tests {
         rows[0] = rows[0].replace("timestamp", "time");
         let e = err_of(&join(&rows));
         assert!(e.contains("missing required column `timestamp`"), "{e}");
+        // A comma-separated file under the space-separated preset: the delimiter is named.
+        let mut rows = good.clone();
+        rows[0] = rows[0].replace(' ', ",");
+        let e = err_of(&join(&rows));
+        assert!(
+            e.contains("missing required column `timestamp`")
+                && e.contains("delimited by ','")
+                && e.contains("csv_delimiter = \",\""),
+            "{e}"
+        );
         // An optional group that is partly there.
         let mut rows = good.clone();
         rows[0] = rows[0].replace("actual_TCP_pose_4", "actual_TCP_speed_4");

@@ -682,6 +682,7 @@ fn write_case(dir: &Path, opts: &SynthOptions) -> Result<SynthReport> {
         },
         robot: RobotInfo {
             model: "UR5e".into(),
+            csv_delimiter: None,
             csv_format: "ur_rtde".into(),
             joints: 6,
         },
