@@ -1,4 +1,4 @@
-//! ROS 2 (and Foxglove JSON) MCAP recordings of the robot → [`RobotStream`].
+//! ROS 2 (and Foxglove JSON or protobuf) MCAP recordings of the robot → [`RobotStream`].
 //!
 //! Channels are selected by the topics of `case.toml [mcap]` ([`McapTopics`]) and decoded by
 //! their schema name and message encoding:
@@ -7,13 +7,15 @@
 //! |---|---|---|
 //! | `joint_states` | `sensor_msgs/msg/JointState` | `cdr` |
 //! | `tcp_pose` | `geometry_msgs/msg/PoseStamped`, `geometry_msgs/msg/TransformStamped`, `tf2_msgs/msg/TFMessage` | `cdr` |
-//! | `tcp_pose` | `foxglove.PoseInFrame` | `json` |
+//! | `tcp_pose` | `foxglove.PoseInFrame`, `foxglove.FrameTransform`, `foxglove.FrameTransforms` | `json` or `protobuf` |
 //!
 //! CDR is decoded by hand: a 4-byte encapsulation header (`00 01` little endian, `00 00` big
 //! endian; the option bytes are ignored), then XCDR1: each primitive aligned to its own size
 //! measured from the end of the header, strings as a `u32` length that counts the NUL.
 //! Schema texts are not parsed: the schema *name* fixes the layout (encoding `ros2msg` or
-//! `ros2idl`).
+//! `ros2idl`). Foxglove messages are decoded by [`mcap_foxglove`](super::mcap_foxglove): JSON
+//! by field name, protobuf dynamically from the `FileDescriptorSet` in the schema record, so
+//! the schema is parsed (and its fields checked) when the channel is met, before its messages.
 //!
 //! The file is **streamed** through the `mcap` crate's sans-io [`LinearReader`], which holds
 //! at most one chunk (compressed and decompressed) at a time, never the whole file: a 50 MB
@@ -30,14 +32,16 @@ use std::fs::File;
 use std::io::Read;
 use std::path::Path;
 
-use mcap::records::{Record, op};
-use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
-use serde::Deserialize;
-
 use crate::error::{Error, IoContext, Result};
 use crate::ingest::case::McapTopics;
+pub use crate::ingest::mcap_foxglove::{
+    FOXGLOVE_FRAME_TRANSFORM, FOXGLOVE_FRAME_TRANSFORMS, FOXGLOVE_POSE_IN_FRAME,
+};
+use crate::ingest::mcap_foxglove::{FoxgloveDecoder, FoxglovePose, FoxgloveType};
 use crate::ingest::rtde::{make_sign_continuous, unit_quaternion};
 use crate::ingest::stream::{Column, RobotStream, StreamReader, TimeSource};
+use mcap::records::{Record, op};
+use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 
 /// Largest MCAP record (and chunk) the reader buffers; a corrupt length field beyond this is
 /// an error instead of a huge allocation. rosbag2 writes 4 MiB chunks by default.
@@ -51,8 +55,6 @@ pub const POSE_STAMPED: &str = "geometry_msgs/msg/PoseStamped";
 pub const TRANSFORM_STAMPED: &str = "geometry_msgs/msg/TransformStamped";
 /// ROS 2 type of `/tf`.
 pub const TF_MESSAGE: &str = "tf2_msgs/msg/TFMessage";
-/// Foxglove pose schema (JSON message encoding).
-pub const FOXGLOVE_POSE_IN_FRAME: &str = "foxglove.PoseInFrame";
 
 /// Reads the robot stream from an MCAP file: `sensor_msgs/msg/JointState` on
 /// `topics.joint_states` joined with the TCP pose on `topics.tcp_pose`.
@@ -70,9 +72,11 @@ pub const FOXGLOVE_POSE_IN_FRAME: &str = "foxglove.PoseInFrame";
 ///   clock, which is an error. When the TCP topic is not in the file the TCP columns stay
 ///   empty (an error with [`Self::require_tcp`]). Rotation `[w, x, y, z]` normalised and
 ///   sign-continuous (first `w ≥ 0`), translation metres → mm.
-/// * `tf2_msgs/msg/TFMessage` and `TransformStamped` topics: the transform whose
+/// * `tf2_msgs/msg/TFMessage` and `TransformStamped` topics, and their Foxglove counterparts
+///   `foxglove.FrameTransforms` and `foxglove.FrameTransform`: the transform whose
 ///   `child_frame_id` is [`Self::tcp_frame`] is the TCP; without a `tcp_frame`, every message
-///   must carry exactly one transform.
+///   must carry exactly one transform, and all of one child frame.
+/// * Foxglove messages (JSON or protobuf): the stamp is the message's `timestamp`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct McapRobotReader {
     /// Topics of the joint states and the TCP pose.
@@ -138,7 +142,8 @@ enum TcpKind {
     PoseStamped,
     TransformStamped,
     TfMessage,
-    FoxglovePose,
+    /// A Foxglove schema: the index of its decoder in `State::foxglove`.
+    Foxglove(usize),
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -151,6 +156,9 @@ enum Role {
 struct SchemaInfo {
     name: String,
     encoding: String,
+    /// The schema data of a `protobuf` schema (a `FileDescriptorSet`), parsed when a
+    /// requested topic uses it; empty for other encodings, whose data is not read.
+    data: Vec<u8>,
 }
 
 struct ChannelInfo {
@@ -197,6 +205,10 @@ struct State<'r> {
     tcp_present: bool,
     joints_present: bool,
     messages: u64,
+    /// Decoders of the Foxglove channels ([`TcpKind::Foxglove`] indexes them).
+    foxglove: Vec<FoxgloveDecoder>,
+    /// Reused per Foxglove message: its decoded poses.
+    fox_poses: Vec<FoxglovePose>,
 }
 
 fn read_some(file: &mut File, buf: &mut [u8]) -> std::io::Result<usize> {
@@ -298,6 +310,8 @@ impl<'r> State<'r> {
             tcp_present: false,
             joints_present: false,
             messages: 0,
+            foxglove: Vec::new(),
+            fox_poses: Vec::new(),
         }
     }
 
@@ -415,7 +429,7 @@ impl<'r> State<'r> {
 
     fn record(&mut self, rec: Record<'_>) -> Result<()> {
         match rec {
-            Record::Schema { header, .. } => {
+            Record::Schema { header, data } => {
                 if header.id == 0 {
                     return Err(Error::at_record(
                         self.path,
@@ -426,6 +440,11 @@ impl<'r> State<'r> {
                 self.schemas.insert(
                     header.id,
                     SchemaInfo {
+                        data: if header.encoding == "protobuf" {
+                            data.into_owned()
+                        } else {
+                            Vec::new()
+                        },
                         name: header.name,
                         encoding: header.encoding,
                     },
@@ -450,6 +469,7 @@ impl<'r> State<'r> {
                 };
                 let role = self.role(
                     &ch.topic,
+                    ch.schema_id,
                     &schema_name,
                     &schema_encoding,
                     &ch.message_encoding,
@@ -515,6 +535,7 @@ impl<'r> State<'r> {
     fn role(
         &mut self,
         topic: &str,
+        schema_id: u16,
         schema: &str,
         schema_encoding: &str,
         encoding: &str,
@@ -543,16 +564,37 @@ impl<'r> State<'r> {
         }
         if topic == t.tcp_pose {
             self.tcp_present = true;
-            let kind = match (schema, encoding) {
-                (POSE_STAMPED, "cdr") if ros2 => TcpKind::PoseStamped,
-                (TRANSFORM_STAMPED, "cdr") if ros2 => TcpKind::TransformStamped,
-                (TF_MESSAGE, "cdr") if ros2 => TcpKind::TfMessage,
-                (FOXGLOVE_POSE_IN_FRAME, "json") => TcpKind::FoxglovePose,
+            let fox = FoxgloveType::from_schema_name(schema);
+            let kind = match (schema, encoding, fox) {
+                (POSE_STAMPED, "cdr", _) if ros2 => TcpKind::PoseStamped,
+                (TRANSFORM_STAMPED, "cdr", _) if ros2 => TcpKind::TransformStamped,
+                (TF_MESSAGE, "cdr", _) if ros2 => TcpKind::TfMessage,
+                (_, "json", Some(ty)) if schema_encoding != "protobuf" => {
+                    self.foxglove.push(FoxgloveDecoder::Json(ty));
+                    TcpKind::Foxglove(self.foxglove.len() - 1)
+                }
+                (_, "protobuf", Some(ty)) if schema_encoding == "protobuf" => {
+                    let data = self
+                        .schemas
+                        .get(&schema_id)
+                        .map_or(&[][..], |s| s.data.as_slice());
+                    let dec = FoxgloveDecoder::protobuf(ty, data).map_err(|why| {
+                        Error::at_record(
+                            self.path,
+                            format!("topic {topic} (schema id {schema_id})"),
+                            why,
+                        )
+                    })?;
+                    self.foxglove.push(dec);
+                    TcpKind::Foxglove(self.foxglove.len() - 1)
+                }
                 _ => {
                     return Err(unsupported(
                         "the TCP",
                         "geometry_msgs/msg/PoseStamped, geometry_msgs/msg/TransformStamped or \
-                         tf2_msgs/msg/TFMessage as cdr, or foxglove.PoseInFrame as json",
+                         tf2_msgs/msg/TFMessage as cdr, or foxglove.PoseInFrame, \
+                         foxglove.FrameTransform or foxglove.FrameTransforms as json or \
+                         protobuf (protobuf schema)",
                     ));
                 }
             };
@@ -665,6 +707,46 @@ impl<'r> State<'r> {
         Ok(())
     }
 
+    /// The TCP pose of a Foxglove message: the one pose of a `PoseInFrame`, or the transform
+    /// of child frame `tcp_frame` (the only one, without a `tcp_frame`).
+    fn foxglove_sample(
+        &mut self,
+        decoder: usize,
+        data: &[u8],
+        poses: &mut Vec<FoxglovePose>,
+    ) -> std::result::Result<Option<(i64, [f64; 7])>, String> {
+        let Some(dec) = self.foxglove.get(decoder) else {
+            return Err(format!("no Foxglove decoder {decoder}"));
+        };
+        let ty = dec.ty();
+        dec.decode(data, poses)?;
+        if !ty.has_child_frames() {
+            return Ok(poses.first().map(|p| (p.stamp_ns, p.pose)));
+        }
+        let want = self.reader.tcp_frame.as_deref();
+        if want.is_none() && poses.len() > 1 {
+            return Err(format!(
+                "a {} with {} transforms: set the TCP child frame (tcp_frame)",
+                ty.name(),
+                poses.len()
+            ));
+        }
+        let mut hit = None;
+        for p in poses.iter() {
+            let child = p.child_frame_id.as_deref().unwrap_or_default();
+            if want.is_none() {
+                self.tf_child(child)?;
+            }
+            if want.is_none_or(|w| w == child) {
+                if hit.is_some() {
+                    return Err(format!("two transforms of child frame {child:?}"));
+                }
+                hit = Some((p.stamp_ns, p.pose));
+            }
+        }
+        Ok(hit)
+    }
+
     fn tcp_sample(
         &mut self,
         kind: TcpKind,
@@ -717,12 +799,11 @@ impl<'r> State<'r> {
                 }
                 hit
             }
-            TcpKind::FoxglovePose => {
-                let m: FoxglovePoseInFrame = serde_json::from_slice(data)
-                    .map_err(|e| format!("invalid foxglove.PoseInFrame JSON: {e}"))?;
-                let stamp = time_ns(m.timestamp.sec, m.timestamp.nsec)?;
-                let (p, o) = (m.pose.position, m.pose.orientation);
-                Some((stamp, [p.x, p.y, p.z, o.x, o.y, o.z, o.w]))
+            TcpKind::Foxglove(i) => {
+                let mut poses = std::mem::take(&mut self.fox_poses);
+                let found = self.foxglove_sample(i, data, &mut poses);
+                self.fox_poses = poses;
+                found?
             }
         };
         let Some((stamp, v)) = found else {
@@ -925,46 +1006,14 @@ fn median_step(t: &[i64]) -> i64 {
     *d.select_nth_unstable(mid).1
 }
 
-fn time_ns(sec: i64, nanosec: u32) -> std::result::Result<i64, String> {
+/// A stamp of whole seconds and nanoseconds (below 1e9) as ns.
+pub(crate) fn time_ns(sec: i64, nanosec: u32) -> std::result::Result<i64, String> {
     if nanosec >= 1_000_000_000 {
         return Err(format!("stamp nanosec {nanosec} is not below 1e9"));
     }
     sec.checked_mul(1_000_000_000)
         .and_then(|s| s.checked_add(nanosec as i64))
         .ok_or_else(|| format!("stamp {sec} s does not fit in i64 ns"))
-}
-
-#[derive(Deserialize)]
-struct FoxTime {
-    sec: i64,
-    nsec: u32,
-}
-
-#[derive(Deserialize)]
-struct FoxVec3 {
-    x: f64,
-    y: f64,
-    z: f64,
-}
-
-#[derive(Deserialize)]
-struct FoxQuat {
-    x: f64,
-    y: f64,
-    z: f64,
-    w: f64,
-}
-
-#[derive(Deserialize)]
-struct FoxPose {
-    position: FoxVec3,
-    orientation: FoxQuat,
-}
-
-#[derive(Deserialize)]
-struct FoxglovePoseInFrame {
-    timestamp: FoxTime,
-    pose: FoxPose,
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1509,7 +1558,8 @@ mod tests {
             let mut flipped = le.clone();
             flipped[n] ^= 0xff;
             let _ = st.joint_state(&flipped, 1, 1);
-            let _ = st.tcp_sample(TcpKind::FoxglovePose, &flipped, 1, 1);
+            st.foxglove = vec![FoxgloveDecoder::Json(FoxgloveType::PoseInFrame)];
+            let _ = st.tcp_sample(TcpKind::Foxglove(0), &flipped, 1, 1);
         }
         let _ = Cow::Borrowed(&le[..]);
     }

@@ -12,6 +12,7 @@ mod decimal;
 pub mod deid;
 pub mod dicom;
 pub mod dicom_lengths;
+pub(crate) mod mcap_foxglove;
 pub mod mcap_robot;
 pub mod ndi;
 pub mod nifti;
