@@ -1564,6 +1564,125 @@ mod tests {
         let _ = Cow::Borrowed(&le[..]);
     }
 
+    fn sdk_fixture() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/mcap/foxglove_sdk_protobuf.mcap")
+    }
+
+    /// The Foxglove SDK's protobuf channels (three samples each) as the TCP, beside a CDR
+    /// joint-state topic: each gives the same TCP samples.
+    #[test]
+    fn foxglove_sdk_protobuf_tcp_topics() {
+        let read = |tcp_pose: &str, tcp_frame: Option<&str>| {
+            McapRobotReader::new(McapTopics {
+                joint_states: "/joint_states".into(),
+                tcp_pose: tcp_pose.into(),
+                tcp_frame: tcp_frame.map(str::to_string),
+            })
+            .read_with_report(&sdk_fixture())
+        };
+        let (pose, report) = read("/tcp_pose", None).unwrap();
+        assert_eq!(report.tcp_matched, 3);
+        assert_eq!(report.topics["/tf"], FOXGLOVE_FRAME_TRANSFORMS);
+        assert_eq!(pose.t_dev_ns[0], 1_733_000_123_456_789);
+        assert_eq!(pose.tcp_translation_mm[0], [400.0, -100.0, 300.0]);
+        for (topic, frame) in [("/tcp_transform", None), ("/tf", Some("tool0"))] {
+            let (s, r) = read(topic, frame).unwrap();
+            assert_eq!(r.tcp_matched, 3, "{topic}");
+            assert_eq!(s.t_dev_ns, pose.t_dev_ns, "{topic}");
+            assert_eq!(s.tcp_translation_mm, pose.tcp_translation_mm, "{topic}");
+            assert_eq!(s.tcp_rotation_wxyz, pose.tcp_rotation_wxyz, "{topic}");
+        }
+        // Two child frames per /tf message and no tcp_frame.
+        let e = read("/tf", None).unwrap_err().to_string();
+        assert!(
+            e.contains("foxglove.FrameTransforms with 2 transforms") && e.contains("tcp_frame"),
+            "{e}"
+        );
+        // A child frame that is not there: no TCP sample at all.
+        let (s, r) = read("/tf", Some("camera")).unwrap();
+        assert_eq!((r.tcp_samples, s.tcp_rotation_wxyz.len()), (0, 0));
+    }
+
+    /// Protobuf schema and message errors name the file, the topic and the message.
+    #[test]
+    fn foxglove_protobuf_errors_name_file_topic_and_message() {
+        let dir = tempfile::tempdir().unwrap();
+        let bytes = std::fs::read(sdk_fixture()).unwrap();
+        let mut schema = Vec::new();
+        for m in mcap::MessageStream::new(&bytes).unwrap() {
+            let m = m.unwrap();
+            if m.channel.topic == "/tcp_pose" {
+                schema = m.channel.schema.as_ref().unwrap().data.to_vec();
+                break;
+            }
+        }
+        let write = |name: &str, schema_data: &[u8], schema_enc: &str, payload: &[u8]| {
+            let p = tmp(&dir, name);
+            let file = std::io::BufWriter::new(File::create(&p).unwrap());
+            let mut w = mcap::WriteOptions::new().create(file).unwrap();
+            let js = w.add_schema(JOINT_STATE, "ros2msg", b"").unwrap();
+            let js = w
+                .add_channel(js, "/joint_states", "cdr", &BTreeMap::new())
+                .unwrap();
+            let fox = w
+                .add_schema(FOXGLOVE_POSE_IN_FRAME, schema_enc, schema_data)
+                .unwrap();
+            let fox = w
+                .add_channel(fox, "/tcp_pose", "protobuf", &BTreeMap::new())
+                .unwrap();
+            for (seq, (ch, data)) in [
+                (js, joint_state(1, 0, &["a"], &[0.5], &[], &[])),
+                (fox, payload.to_vec()),
+            ]
+            .into_iter()
+            .enumerate()
+            {
+                let h = mcap::records::MessageHeader {
+                    channel_id: ch,
+                    sequence: seq as u32 + 7,
+                    log_time: 40 + seq as u64,
+                    publish_time: 40,
+                };
+                w.write_to_known_channel(&h, &data).unwrap();
+            }
+            w.finish().unwrap();
+            p
+        };
+        let err = |p: PathBuf| {
+            McapRobotReader::new(topics())
+                .read(&p)
+                .unwrap_err()
+                .to_string()
+        };
+        let e = err(write("garbage.mcap", b"\x0a\xff", "protobuf", b""));
+        assert!(
+            e.contains("garbage.mcap")
+                && e.contains("topic /tcp_pose")
+                && e.contains("not a valid google.protobuf.FileDescriptorSet"),
+            "{e}"
+        );
+        let e = err(write("empty.mcap", b"", "protobuf", b""));
+        assert!(
+            e.contains("empty.mcap") && e.contains("no message \"foxglove.PoseInFrame\""),
+            "{e}"
+        );
+        // A protobuf message under a jsonschema schema: not a combination this reader knows.
+        let e = err(write("mixed.mcap", b"", "jsonschema", b""));
+        assert!(e.contains("\"protobuf\"") && e.contains("/tcp_pose"), "{e}");
+        let e = err(write("bad.mcap", &schema, "protobuf", b"\x0a\x05\x08"));
+        assert!(
+            e.contains("bad.mcap")
+                && e.contains("topic /tcp_pose message sequence 8 (log_time 41)")
+                && e.contains("does not decode"),
+            "{e}"
+        );
+        let e = err(write("unset.mcap", &schema, "protobuf", b""));
+        assert!(
+            e.contains("log_time 41") && e.contains("foxglove.PoseInFrame.timestamp is not set"),
+            "{e}"
+        );
+    }
+
     #[test]
     fn truncated_and_corrupt_mcap_files_are_errors() {
         let bytes = std::fs::read(fixture().join("robot/robot.mcap")).unwrap();
