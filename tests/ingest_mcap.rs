@@ -248,3 +248,108 @@ fn compressed_message_payloads_are_named() {
         "{e}"
     );
 }
+
+/// One TCP entry as `mcap-protobuf-support` decoded it (`tests/python/decode_protobuf_mcap.py`).
+#[derive(Deserialize)]
+struct PyPose {
+    t_ns: i64,
+    child: Option<String>,
+    p: [f64; 3],
+    q: [f64; 4],
+}
+
+/// Issue 19, finding 7: the Foxglove SDK's default channels write protobuf (schema = a
+/// `FileDescriptorSet`), which was refused. An MCAP written by the official `foxglove-sdk`
+/// with its PoseInFrame, FrameTransform and FrameTransforms channels reads to the values the
+/// writer logged, and to what `mcap-protobuf-support` (Google's protobuf runtime) decodes from
+/// the same file, on each of the three TCP topics.
+#[test]
+fn reads_the_foxglove_sdk_protobuf_channels() {
+    let tmp = tempdir();
+    let (ok, out) = run_python("write_foxglove_mcap.py", &[tmp.path().as_os_str()]);
+    assert!(ok, "foxglove-sdk writer failed:\n{out}");
+    let want: Expected =
+        serde_json::from_slice(&std::fs::read(tmp.path().join("expected.json")).unwrap()).unwrap();
+    let file = tmp.path().join("foxglove.mcap");
+    let decoded = tmp.path().join("decoded.json");
+    let (ok, out) = run_python(
+        "decode_protobuf_mcap.py",
+        &[file.as_os_str(), decoded.as_os_str()],
+    );
+    assert!(ok, "mcap-protobuf-support decoding failed:\n{out}");
+    let py: std::collections::BTreeMap<String, Vec<PyPose>> =
+        serde_json::from_slice(&std::fs::read(&decoded).unwrap()).unwrap();
+
+    for (topic, frame) in [
+        ("/tcp_pose", None),
+        ("/tcp_transform", None),
+        ("/tf", Some("tool0")),
+    ] {
+        let reader = McapRobotReader::new(McapTopics {
+            joint_states: "/joint_states".into(),
+            tcp_pose: topic.into(),
+            tcp_frame: frame.map(str::to_string),
+        });
+        let (got, report) = reader.read_with_report(&file).unwrap();
+        assert_eq!(got.time_source, Some(TimeSource::HeaderStamp));
+        assert_eq!(got.t_dev_ns, want.t_ns, "{topic}: stamps, exactly");
+        assert_eq!(got.joint_names, want.joint_names);
+        same_bits("q", &got.q_rad, &want.q.concat());
+        assert_eq!(report.tcp_samples, want.t_ns.len(), "{topic}");
+        assert_eq!(report.tcp_matched, want.t_ns.len(), "{topic}");
+
+        // Against the values the test logged through the SDK.
+        let dp = max_abs(
+            got.tcp_translation_mm.iter().flatten().copied(),
+            want.tcp_mm.iter().flatten().copied(),
+        );
+        let dq = max_abs(
+            got.tcp_rotation_wxyz.iter().flatten().copied(),
+            want.tcp_wxyz.iter().flatten().copied(),
+        );
+        // Against mcap-protobuf-support's decoding of the same file, TCP entries only.
+        let theirs: Vec<&PyPose> = py[topic]
+            .iter()
+            .filter(|e| frame.is_none_or(|f| e.child.as_deref() == Some(f)))
+            .collect();
+        assert_eq!(theirs.len(), got.len(), "{topic}");
+        let mut dp_py = 0.0f64;
+        let mut dq_py = 0.0f64;
+        for (k, e) in theirs.iter().enumerate() {
+            assert_eq!(e.t_ns, got.t_dev_ns[k], "{topic} sample {k}");
+            for i in 0..3 {
+                dp_py = dp_py.max((e.p[i] * 1000.0 - got.tcp_translation_mm[k][i]).abs());
+            }
+            let n = e.q.iter().map(|x| x * x).sum::<f64>().sqrt();
+            let wxyz = [e.q[3] / n, e.q[0] / n, e.q[1] / n, e.q[2] / n];
+            for i in 0..4 {
+                dq_py = dq_py.max((wxyz[i] - got.tcp_rotation_wxyz[k][i]).abs());
+            }
+        }
+        eprintln!(
+            "{topic}: {} samples; vs written |Δp| {dp:.2e} mm, |Δq| {dq:.2e}; \
+             vs mcap-protobuf-support |Δp| {dp_py:.2e} mm, |Δq| {dq_py:.2e}",
+            got.len()
+        );
+        assert!(dp < 1e-9 && dq < 1e-12, "{topic}: {dp} mm, {dq}");
+        assert_eq!(
+            dp_py, 0.0,
+            "{topic}: the same doubles as mcap-protobuf-support"
+        );
+        assert!(dq_py <= 1e-15, "{topic}: {dq_py}");
+    }
+
+    // Two transforms per /tf message and no tcp_frame: the error says which setting chooses.
+    let e = McapRobotReader::new(McapTopics {
+        joint_states: "/joint_states".into(),
+        tcp_pose: "/tf".into(),
+        tcp_frame: None,
+    })
+    .read(&file)
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("foxglove.mcap") && e.contains("tcp_frame"),
+        "{e}"
+    );
+}

@@ -312,9 +312,11 @@ pub struct McapTopics {
     /// `sensor_msgs/msg/JointState` topic.
     pub joint_states: String,
     /// TCP pose topic: `geometry_msgs/msg/PoseStamped`, `TransformStamped`,
-    /// `tf2_msgs/msg/TFMessage` or Foxglove `foxglove.PoseInFrame`.
+    /// `tf2_msgs/msg/TFMessage`, or Foxglove `foxglove.PoseInFrame`, `FrameTransform`,
+    /// `FrameTransforms` (JSON or protobuf).
     pub tcp_pose: String,
-    /// `child_frame_id` of the TCP on a TF topic (e.g. `tool0`); not needed for pose topics.
+    /// `child_frame_id` of the TCP on a TF or Foxglove transform topic (e.g. `tool0`); not
+    /// needed for pose topics.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tcp_frame: Option<String>,
 }
