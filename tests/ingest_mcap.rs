@@ -317,14 +317,11 @@ fn reads_the_foxglove_sdk_protobuf_channels() {
         let mut dq_py = 0.0f64;
         for (k, e) in theirs.iter().enumerate() {
             assert_eq!(e.t_ns, got.t_dev_ns[k], "{topic} sample {k}");
-            for i in 0..3 {
-                dp_py = dp_py.max((e.p[i] * 1000.0 - got.tcp_translation_mm[k][i]).abs());
-            }
+            let mm = e.p.map(|m| m * 1000.0);
+            dp_py = dp_py.max(max_abs(mm, got.tcp_translation_mm[k]));
             let n = e.q.iter().map(|x| x * x).sum::<f64>().sqrt();
             let wxyz = [e.q[3] / n, e.q[0] / n, e.q[1] / n, e.q[2] / n];
-            for i in 0..4 {
-                dq_py = dq_py.max((wxyz[i] - got.tcp_rotation_wxyz[k][i]).abs());
-            }
+            dq_py = dq_py.max(max_abs(wxyz, got.tcp_rotation_wxyz[k]));
         }
         eprintln!(
             "{topic}: {} samples; vs written |Δp| {dp:.2e} mm, |Δq| {dq:.2e}; \

@@ -533,8 +533,11 @@ mod tests {
         .unwrap()
     }
 
-    /// Per topic: schema name, schema data and message payloads, in file order.
-    fn sdk_channels() -> BTreeMap<String, (String, Vec<u8>, Vec<Vec<u8>>)> {
+    /// A channel's schema name, schema data and message payloads, in file order.
+    type SdkChannel = (String, Vec<u8>, Vec<Vec<u8>>);
+
+    /// The protobuf channels of [`sdk_mcap`] by topic.
+    fn sdk_channels() -> BTreeMap<String, SdkChannel> {
         let bytes = sdk_mcap();
         let mut out = BTreeMap::new();
         for m in mcap::MessageStream::new(&bytes).unwrap() {

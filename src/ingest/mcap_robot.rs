@@ -13,7 +13,7 @@
 //! endian; the option bytes are ignored), then XCDR1: each primitive aligned to its own size
 //! measured from the end of the header, strings as a `u32` length that counts the NUL.
 //! Schema texts are not parsed: the schema *name* fixes the layout (encoding `ros2msg` or
-//! `ros2idl`). Foxglove messages are decoded by [`mcap_foxglove`](super::mcap_foxglove): JSON
+//! `ros2idl`). Foxglove messages are decoded by the crate-private `ingest::mcap_foxglove`: JSON
 //! by field name, protobuf dynamically from the `FileDescriptorSet` in the schema record, so
 //! the schema is parsed (and its fields checked) when the channel is met, before its messages.
 //!
