@@ -22,6 +22,8 @@
 
 use std::borrow::Cow;
 
+use prost_reflect::prost::Message as _;
+use prost_reflect::prost_types::FileDescriptorSet;
 use prost_reflect::{
     DescriptorPool, DynamicMessage, FieldDescriptor, Kind, MessageDescriptor, ReflectMessage, Value,
 };
@@ -100,15 +102,31 @@ impl FoxgloveDecoder {
         ty: FoxgloveType,
         schema_data: &[u8],
     ) -> std::result::Result<Self, String> {
-        let mut pool = DescriptorPool::global();
-        pool.decode_file_descriptor_set(schema_data).map_err(|e| {
+        let invalid = |e: &dyn std::fmt::Display| {
             format!(
                 "the protobuf schema {:?} ({} bytes) is not a valid \
                  google.protobuf.FileDescriptorSet: {e}",
                 ty.name(),
                 schema_data.len()
             )
-        })?;
+        };
+        let mut set = FileDescriptorSet::decode(schema_data).map_err(|e| invalid(&e))?;
+        // prost-reflect 0.16 panics (an index past its file list) on a `syntax` it does not
+        // know, found by fuzzing: checked here first. Empty means proto2, as when unset.
+        for f in &mut set.file {
+            match f.syntax.as_deref() {
+                None | Some("proto2" | "proto3") => {}
+                Some("") => f.syntax = None,
+                Some(other) => {
+                    return Err(invalid(&format_args!(
+                        "file {:?} has syntax {other:?}; this reader knows proto2 and proto3",
+                        f.name()
+                    )));
+                }
+            }
+        }
+        let mut pool = DescriptorPool::global();
+        pool.add_file_descriptor_set(set).map_err(|e| invalid(&e))?;
         let message = pool.get_message_by_name(ty.name()).ok_or_else(|| {
             let mut names: Vec<String> = pool
                 .all_messages()
@@ -519,8 +537,6 @@ fn decode_json(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use prost_reflect::prost::Message as _;
-    use prost_reflect::prost_types::FileDescriptorSet;
     use std::collections::BTreeMap;
 
     /// An MCAP written by the Foxglove SDK (Python `foxglove-sdk` 0.30.3, its default
@@ -721,6 +737,21 @@ mod tests {
             e.contains("foxglove.PoseInFrame.pose.position.x is string") && e.contains("double"),
             "{e}"
         );
+        // A syntax prost-reflect does not know (it panicked on one): a named error.
+        for (syntax, ok) in [("prouo3", false), ("editions", false), ("", true)] {
+            let data = edited("/tcp_pose", |set| {
+                set.file.last_mut().unwrap().syntax = Some(syntax.into());
+            });
+            match FoxgloveDecoder::protobuf(pose, &data) {
+                Ok(_) => assert!(ok, "{syntax:?}"),
+                Err(e) => assert!(
+                    !ok && e.contains(&format!(
+                        "\"foxglove/PoseInFrame.proto\" has syntax {syntax:?}"
+                    )),
+                    "{e}"
+                ),
+            }
+        }
         // A missing dependency file resolves from the well-known types.
         let data = edited("/tcp_pose", |set| {
             set.file

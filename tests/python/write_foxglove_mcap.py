@@ -2,7 +2,9 @@
 SDK's default protobuf encoding, and the values it wrote as JSON, so that arthrocut's MCAP
 reader can be checked against a Foxglove writer it shares no code with.
 
-usage: write_foxglove_mcap.py OUT_DIR [SAMPLES]
+usage: write_foxglove_mcap.py OUT_DIR [SAMPLES [plain]]
+
+`plain` writes no chunks and no CRCs (a fuzzing seed whose mutations reach the messages).
 
 OUT_DIR/foxglove.mcap holds, for each of SAMPLES (default 600) samples at 500 Hz:
   /joint_states   sensor_msgs/msg/JointState, CDR serialized by `rosbags`, logged on a raw
@@ -39,6 +41,11 @@ FIRST_STAMP_NS = 1_733_000_123_456_789  # a wall-clock stamp, deliberately not r
 def main() -> None:
     out = Path(sys.argv[1])
     samples = int(sys.argv[2]) if len(sys.argv) > 2 else SAMPLES
+    options = None
+    if sys.argv[3:] == ["plain"]:
+        options = foxglove.mcap.MCAPWriteOptions(
+            compression=None, use_chunks=False, calculate_chunk_crcs=False,
+            calculate_data_section_crc=False, calculate_summary_section_crc=False)
     ts = get_typestore(Stores.ROS2_HUMBLE)
     T = ts.types
     Time = T["builtin_interfaces/msg/Time"]
@@ -50,7 +57,7 @@ def main() -> None:
     rng = np.random.default_rng(20261217)
     expected = {"t_ns": [], "joint_names": JOINTS, "q": [], "qd": [], "tau": [],
                 "tcp_mm": [], "tcp_wxyz": []}
-    with foxglove.open_mcap(out / "foxglove.mcap", context=ctx):
+    with foxglove.open_mcap(out / "foxglove.mcap", context=ctx, writer_options=options):
         js = Channel("/joint_states", message_encoding="cdr", context=ctx,
                      schema=Schema(name=JointState.__msgtype__, encoding="ros2msg",
                                    data=js_schema.encode()))
