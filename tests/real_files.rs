@@ -648,14 +648,14 @@ fn a_pacs_study_folder_skips_its_non_volume_objects_and_refuses_the_tie() {
         let note = vol.provenance.warnings.join("\n");
         assert!(
             note.contains(
-                "8 files skipped as no volume slice: 3 DICOMDIR, 4 not a cross-sectional image"
+                "8 files skipped as no volume slice: 3 DICOMDIR, 4 not a CT, MR or PET image (secondary capture, ultrasound, X-ray, segmentation, …), 1 localizer [Secondary Capture Image Storage]"
             ),
             "{note}"
         );
         assert!(
             vol.summary()
                 .to_string()
-                .contains("skipped S4010/I50: not a cross-sectional image (secondary capture, …) (Secondary Capture Image Storage)")
+                .contains("skipped S4010/I50: not a CT, MR or PET image (secondary capture, ultrasound, X-ray, segmentation, …) (Secondary Capture Image Storage)")
         );
     }
 }
@@ -883,7 +883,9 @@ fn frames_without_positions_are_refused_when_read() {
         .unwrap_err()
         .to_string();
     assert!(
-        e.contains("(5200,9230)") && e.contains("10 frames but 0 per-frame functional group items"),
+        e.contains("(5200,9230)")
+            && e.contains("10 frames but 0 per-frame functional group items")
+            && e.contains("the folder holds no other volume (1 file skipped"),
         "{e}"
     );
 }

@@ -209,7 +209,9 @@ impl SkipKind {
             SkipKind::NotDicom => "not DICOM",
             SkipKind::Dicomdir => "DICOMDIR",
             SkipKind::NoImage => "no image (report, presentation state, raw data)",
-            SkipKind::NotCrossSectional => "not a cross-sectional image (secondary capture, …)",
+            SkipKind::NotCrossSectional => {
+                "not a CT, MR or PET image (secondary capture, ultrasound, X-ray, segmentation, …)"
+            }
             SkipKind::Localizer => "localizer",
             SkipKind::Mosaic => "Siemens MOSAIC",
             SkipKind::NoGeometry => "no patient geometry",
@@ -243,7 +245,7 @@ pub struct DicomScan {
 }
 
 impl DicomScan {
-    /// The skipped objects counted by kind, e.g. `2 not a cross-sectional image (…), 1 no
+    /// The skipped objects counted by kind, e.g. `2 not a CT, MR or PET image (…), 1 no
     /// image (…)`; `None` when nothing was skipped.
     pub fn skipped_note(&self) -> Option<String> {
         if self.skipped.is_empty() {
@@ -253,9 +255,24 @@ impl DicomScan {
         for s in &self.skipped {
             *counts.entry(s.kind).or_default() += 1;
         }
+        // The storage classes of the images skipped by class, named (up to five).
+        let mut classes: Vec<String> = self
+            .skipped
+            .iter()
+            .filter(|s| s.kind == SkipKind::NotCrossSectional)
+            .filter_map(|s| s.sop_class.as_deref().map(sop_class_name))
+            .collect();
+        classes.sort();
+        classes.dedup();
+        let named = match classes.len() {
+            0 => String::new(),
+            n if n <= 5 => format!(" [{}]", classes.join(", ")),
+            n => format!(" [{}, and {} more classes]", classes[..5].join(", "), n - 5),
+        };
+        let n = self.skipped.len();
         Some(format!(
-            "{} files skipped as no volume slice: {}",
-            self.skipped.len(),
+            "{n} {} skipped as no volume slice: {}{named}",
+            if n == 1 { "file" } else { "files" },
             counts
                 .iter()
                 .map(|(k, n)| format!("{n} {}", k.label()))
@@ -1116,8 +1133,8 @@ fn choose<'a>(
                 path: bad.path.clone(),
                 record,
                 message: format!(
-                    "{message} (no other volume in the folder{})",
-                    skipped_note()
+                    "{message}; the folder holds no other volume ({})",
+                    scan.skipped_note().unwrap_or_default()
                 ),
             });
         }
@@ -1210,13 +1227,20 @@ fn choose<'a>(
         }
     }
     if best.len() > 1 {
+        let one_series = best.iter().all(|s| s.series_uid == best[0].series_uid);
+        let why = if one_series {
+            "the stacks of one series: time points or another dimension of a 4-D \
+             acquisition, or echoes"
+        } else {
+            "two reconstructions of one scan, say, which differ in kernel and range"
+        };
         return Err(Error::invalid(
             dir,
             format!(
                 "{} stacks tie under the series rule ({}), and arthrocut does not pick one \
-                 silently (two reconstructions of one scan, say, differ in kernel and range): \
-                 {}. Name the one to read: [imaging] ct_series_uid / mr_series_uid (and \
-                 ct_stack / mr_stack) in case.toml, or --series (and --stack) on the command line.",
+                 silently ({why}): {}. Name the one to read: [imaging] ct_series_uid / \
+                 mr_series_uid (and ct_stack / mr_stack) in case.toml, or --series (and \
+                 --stack) on the command line.",
                 best.len(),
                 rule_text(reader),
                 best.iter()
@@ -2555,7 +2579,7 @@ mod tests {
         );
         let summary = got.summary().to_string();
         assert!(
-            summary.contains("skipped summary.dcm: not a cross-sectional image")
+            summary.contains("skipped summary.dcm: not a CT, MR or PET image")
                 && summary.contains("(Secondary Capture Image Storage)"),
             "{summary}"
         );
