@@ -17,7 +17,7 @@ use arthrocut::ingest::mcap_robot::McapRobotReader;
 use arthrocut::ingest::ndi::NdiCsvReader;
 use arthrocut::ingest::plus::PlusSequenceReader;
 use arthrocut::ingest::rtde::RtdeCsvReader;
-use arthrocut::ingest::stream::{PoseStatus, StreamReader, TimeSource};
+use arthrocut::ingest::stream::{PoseStatus, StreamReader, TimeSource, canonical_wxyz};
 use arthrocut::ingest::volume::Volume;
 use common::*;
 use nalgebra::{Matrix3, UnitQuaternion};
@@ -132,6 +132,13 @@ fn check_plus(rel: &str, expect_tools: &[(&str, usize)]) {
                 worst_mm = worst_mm.max((tool.translation_mm[k][a] - m[4 * a + 3]).abs());
             }
             let [w0, x, y, z] = tool.rotation_wxyz[k];
+            // Finding 10: the one sign convention, whatever the file's matrix gives.
+            assert_eq!(
+                canonical_wxyz(tool.rotation_wxyz[k]),
+                tool.rotation_wxyz[k],
+                "{rel} {} sample {k}: w ≥ 0",
+                tool.name
+            );
             let q = UnitQuaternion::new_normalize(nalgebra::Quaternion::new(w0, x, y, z));
             let r: Matrix3<f64> = q.to_rotation_matrix().into_inner();
             let block = Matrix3::from_fn(|a, b| m[4 * a + b]);
@@ -154,6 +161,46 @@ fn check_plus(rel: &str, expect_tools: &[(&str, usize)]) {
         worst_excess < 1e-9,
         "{rel}: rotation off by {worst_rot}, more than twice the block's orthonormality defect"
     );
+}
+
+/// Finding 10: the same rotation has the same four numbers from every reader. The first
+/// rotation of a real PLUS file, written into an NDI Track export as the quaternion of the
+/// opposite sign (`−q`, the same rotation), reads back equal to PLUS's, to the last bit of the
+/// six decimals NDI prints.
+#[test]
+fn a_rotation_reads_the_same_from_plus_and_ndi() {
+    let plus = PlusSequenceReader::default()
+        .read(&data("plus/TestImages/ReferenceToRASCalibration.igs.mha"))
+        .unwrap();
+    let tool = &plus.tools[0];
+    let k = (0..tool.len())
+        .find(|&k| tool.status[k].has_pose())
+        .unwrap();
+    let q = tool.rotation_wxyz[k];
+    let neg = q.map(|v| -v);
+    // NDI Track's layout: `Tools`, then per tool its port cell, Frame, Face, State, the pose,
+    // Error and the marker count.
+    let csv = format!(
+        "Tools,Port 0x01: A  s/n:S1,Frame,Face,State,Q0,Qx,Qy,Qz,Tx,Ty,Tz,Error,Markers\n\
+         1,Port 0x01: A  s/n:S1,1,1,OK,{:.6},{:.6},{:.6},{:.6},1.000,2.000,3.000,0.1,0\n",
+        neg[0], neg[1], neg[2], neg[3]
+    );
+    let tmp = tempdir();
+    let path = tmp.path().join("track.csv");
+    std::fs::write(&path, csv).unwrap();
+    let ndi = NdiCsvReader::default()
+        .read(&path)
+        .unwrap_or_else(|e| panic!("NDI export not read: {e}"));
+    let got = ndi.tools[0].rotation_wxyz[0];
+    let rounded = q.map(|v| (v * 1e6).round() / 1e6);
+    let n = rounded.iter().map(|v| v * v).sum::<f64>().sqrt();
+    for a in 0..4 {
+        assert!(
+            (got[a] - rounded[a] / n).abs() < 1e-12,
+            "NDI {got:?} against PLUS {q:?}"
+        );
+    }
+    assert!(got[0] >= 0.0 && q[0] >= 0.0);
 }
 
 #[test]

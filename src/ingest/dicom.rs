@@ -2060,7 +2060,7 @@ mod tests {
             v.provenance
                 .warnings
                 .iter()
-                .any(|w| w.contains("1 files skipped"))
+                .any(|w| w.contains("1 file skipped as no volume slice: 1 not DICOM"))
         );
         let pick = DicomSeriesReader {
             series_uid: Some("2.25.1234".into()),
