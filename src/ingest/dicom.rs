@@ -1440,7 +1440,30 @@ pub fn stack_geometry(
 pub fn read_dicom_series(dir: &Path, reader: &DicomSeriesReader) -> Result<Volume> {
     let scan = scan_dicom_folder(dir)?;
     let (stack, note) = choose(dir, &scan, reader)?;
-    let (slices, geometry, mut warnings) = stack_geometry(dir, stack, reader)?;
+    let (slices, geometry, mut warnings) =
+        stack_geometry(dir, stack, reader).map_err(|e| match e {
+            // A series chosen by rule among others: say which others could be named instead.
+            Error::Invalid { path, message }
+                if reader.series_uid.is_none() && scan.candidates.len() > 1 =>
+            {
+                Error::Invalid {
+                    path,
+                    message: format!(
+                        "{message}. This series was chosen by rule ({}); the folder also holds: \
+                         {}; name another with [imaging] ct_series_uid / mr_series_uid, or \
+                         --series",
+                        rule_text(reader),
+                        scan.candidates
+                            .iter()
+                            .filter(|c| !std::ptr::eq(*c, stack))
+                            .map(describe)
+                            .collect::<Vec<_>>()
+                            .join("; ")
+                    ),
+                }
+            }
+            other => other,
+        })?;
     warnings.extend(note);
     warnings.extend(scan.skipped_note());
     let first = &slices[0];
@@ -2061,6 +2084,19 @@ mod tests {
                 .warnings
                 .iter()
                 .any(|w| w.contains("1 file skipped as no volume slice: 1 not DICOM"))
+        );
+        // The rule's pick refused for its geometry: the message names the other candidate.
+        let sorted = by_position(&files);
+        set_ipp(&sorted[5], {
+            let (a, b) = (ipp(&sorted[4]), ipp(&sorted[5]));
+            std::array::from_fn(|r| b[r] + 0.3 * (b[r] - a[r]))
+        });
+        let e = err(tmp.path());
+        assert!(
+            e.contains("non-uniform spacing")
+                && e.contains("chosen by rule")
+                && e.contains("the folder also holds: series 2.25.1234"),
+            "{e}"
         );
         let pick = DicomSeriesReader {
             series_uid: Some("2.25.1234".into()),
