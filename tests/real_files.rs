@@ -1003,3 +1003,77 @@ fn survey_files_listed_in_env() {
         println!("{path}\t{}", outcome(kind, Path::new(path.trim())));
     }
 }
+
+/// The DICOM outcomes SOURCES.md first observed with the CLI, asserted: Siemens XA10's
+/// enhanced fMRI splits into its four time points, which tie ("4-D"), and the first named
+/// has the reference's grid; a folder holding only a localizer, or only secondary captures,
+/// holds no volume and says what it skipped; JPEG-LS secondary captures are skipped by SOP
+/// class before any decoding.
+#[test]
+fn non_volume_folders_and_4d_series_are_refused_for_the_right_reason() {
+    let xa10 = data("dicom/dcm_qa_enh_siemens_xa10/In");
+    let e = read_dicom_series(&xa10, &DicomSeriesReader::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("4 stacks tie") && e.contains("4-D"), "{e}");
+    let uid = series_uid_of(&data(
+        "dicom/dcm_qa_enh_siemens_xa10/In/Siemens/XA10/6_1.dcm",
+    ));
+    let first = read_dicom_series(
+        &xa10,
+        &DicomSeriesReader {
+            series_uid: Some(uid),
+            stack: Some(1),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(first.dims(), [64, 64, 6]);
+    let (ok, text) = run_python(
+        "real_dicom_values.py",
+        &[
+            "nifti4d".as_ref(),
+            data("dicom/dcm_qa_enh_siemens_xa10/Ref/Siemens_REST1_w_SMS_PF7-8_6.nii").as_os_str(),
+        ],
+    );
+    assert!(ok, "{text}");
+    let want: Value = serde_json::from_str(text.trim()).unwrap();
+    let lps: Vec<Vec<f64>> = want["lps_from_index"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(f64s)
+        .collect();
+    let m = nalgebra::Matrix4::from_fn(|i, j| lps[i][j])
+        .try_inverse()
+        .unwrap()
+        * first.lps_from_index();
+    let off = (m - m.map(f64::round)).abs().max();
+    assert!(
+        off < 1e-3,
+        "XA10 stack 1 is not on the reference's grid: {m}"
+    );
+    let sum: f64 = first.voxels.iter().map(|&v| f64::from(v)).sum();
+    assert_eq!(
+        sum,
+        want["first_volume_sum"].as_f64().unwrap(),
+        "XA10 time point 1"
+    );
+
+    for (dir, want) in [
+        (
+            "dicom/dcm_qa_ct_philips_S21570/S1000",
+            "no DICOM volume found (2 files skipped as no volume slice: 1 DICOMDIR, 1 localizer)",
+        ),
+        (
+            "dicom/dcm_qa_ct_philips_S21570/S4010",
+            "no DICOM volume found (5 files skipped as no volume slice: 1 DICOMDIR, 4 not a CT, MR or PET image",
+        ),
+        ("dicom/jpeg_ls/pydicom", "[Secondary Capture Image Storage]"),
+    ] {
+        let e = read_dicom_series(&data(dir), &DicomSeriesReader::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(want), "{dir}: {e}");
+    }
+}
