@@ -8,6 +8,7 @@
 pub mod align;
 pub mod cli;
 pub mod error;
+pub mod eval;
 pub mod export;
 pub mod fsio;
 pub mod geom;

@@ -653,6 +653,106 @@ pub struct PlannedPlane {
     pub entry_mm: [f64; 3],
     /// Unit direction of saw travel, in the plane.
     pub cut_direction: [f64; 3],
+    /// The resection window: the part of the plane over which the executed cut is scored
+    /// (`eval`). Absent in older plans; `eval::PlaneFrame::window_polygon` then derives the
+    /// default rectangle (see `docs/case-format.md`, "Resection window").
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub window: Option<ResectionWindow>,
+}
+
+/// A resection window: a simple polygon in the plane's own 2-D frame `(u, v)`, mm.
+///
+/// The frame is right-handed `(u, v, normal)` with its origin at `entry_mm`:
+/// `u` = `cut_direction` made orthogonal to `normal` and normalised, `v` = `normal × u`.
+/// A point `(u, v)` of the window is `entry_mm + u·û + v·v̂` in CT LPS mm.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ResectionWindow {
+    /// At least three vertices `[u, v]` (mm) of a simple polygon, in either winding, not
+    /// repeating the first vertex at the end.
+    pub polygon_mm: Vec<[f64; 2]>,
+}
+
+impl ResectionWindow {
+    /// Smallest window area accepted, mm².
+    pub const MIN_AREA_MM2: f64 = 1.0;
+
+    /// Checks the polygon: at least three finite vertices, area ≥ [`Self::MIN_AREA_MM2`],
+    /// and no two non-adjacent edges touching (a simple polygon).
+    pub fn check(&self) -> std::result::Result<(), String> {
+        let p = &self.polygon_mm;
+        if p.len() < 3 {
+            return Err(format!(
+                "window has {} vertices; at least 3 needed",
+                p.len()
+            ));
+        }
+        if !p.iter().flatten().all(|v| v.is_finite()) {
+            return Err("window has a vertex that is not a finite number".into());
+        }
+        let area = polygon_area_mm2(p).abs();
+        if area < Self::MIN_AREA_MM2 {
+            return Err(format!(
+                "window area is {area:.3} mm²; at least {} mm² needed",
+                Self::MIN_AREA_MM2
+            ));
+        }
+        let n = p.len();
+        for i in 0..n {
+            for j in i + 1..n {
+                let adjacent = j == i + 1 || (i == 0 && j == n - 1);
+                if !adjacent && segments_touch(p[i], p[(i + 1) % n], p[j], p[(j + 1) % n]) {
+                    return Err(format!(
+                        "window edges {i} and {j} cross: not a simple polygon"
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Signed shoelace area of a polygon (positive when counter-clockwise), mm².
+pub fn polygon_area_mm2(p: &[[f64; 2]]) -> f64 {
+    let n = p.len();
+    (0..n)
+        .map(|i| {
+            let (a, b) = (p[i], p[(i + 1) % n]);
+            a[0] * b[1] - b[0] * a[1]
+        })
+        .sum::<f64>()
+        / 2.0
+}
+
+/// Whether the closed segments `a–b` and `c–d` share a point.
+fn segments_touch(a: [f64; 2], b: [f64; 2], c: [f64; 2], d: [f64; 2]) -> bool {
+    let orient = |p: [f64; 2], q: [f64; 2], r: [f64; 2]| {
+        let v = (q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0]);
+        if v > 0.0 {
+            1
+        } else if v < 0.0 {
+            -1
+        } else {
+            0
+        }
+    };
+    let on = |p: [f64; 2], q: [f64; 2], r: [f64; 2]| {
+        r[0] >= p[0].min(q[0])
+            && r[0] <= p[0].max(q[0])
+            && r[1] >= p[1].min(q[1])
+            && r[1] <= p[1].max(q[1])
+    };
+    let (o1, o2, o3, o4) = (
+        orient(a, b, c),
+        orient(a, b, d),
+        orient(c, d, a),
+        orient(c, d, b),
+    );
+    (o1 != o2 && o3 != o4)
+        || (o1 == 0 && on(a, b, c))
+        || (o2 == 0 && on(a, b, d))
+        || (o3 == 0 && on(c, d, a))
+        || (o4 == 0 && on(c, d, b))
 }
 
 /// An anatomical landmark.
@@ -712,6 +812,29 @@ pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn window_polygons_are_checked() {
+        let w = |p: &[[f64; 2]]| ResectionWindow {
+            polygon_mm: p.to_vec(),
+        };
+        let square = [[0.0, -5.0], [10.0, -5.0], [10.0, 5.0], [0.0, 5.0]];
+        assert!(w(&square).check().is_ok());
+        assert!((polygon_area_mm2(&square) - 100.0).abs() < 1e-12);
+        let mut cw = square;
+        cw.reverse();
+        assert!(w(&cw).check().is_ok(), "either winding");
+        assert!(w(&square[..2]).check().unwrap_err().contains("3 needed"));
+        let bowtie = [[0.0, 0.0], [10.0, 10.0], [10.0, 0.0], [0.0, 10.0]];
+        assert!(w(&bowtie).check().unwrap_err().contains("simple"));
+        let sliver = [[0.0, 0.0], [10.0, 0.0], [10.0, 0.05]];
+        assert!(w(&sliver).check().unwrap_err().contains("area"));
+        assert!(
+            w(&[[0.0, 0.0], [f64::NAN, 0.0], [0.0, 3.0]])
+                .check()
+                .is_err()
+        );
+    }
 
     #[test]
     fn relative_paths_are_enforced() {

@@ -103,6 +103,11 @@ fn validate_plan(path: &Path, plan: &Plan, tol: &PreopTolerances) -> Result<()> 
                 p.id
             ));
         }
+        if let Some(w) = &p.window
+            && let Err(e) = w.check()
+        {
+            return bad(format!("plane {}: {e}", p.id));
+        }
         if p.resection_mm < 0.0 || p.cut_depth_mm <= 0.0 {
             return bad(format!(
                 "plane {}: resection_mm must be ≥ 0 and cut_depth_mm > 0",

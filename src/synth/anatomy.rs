@@ -528,6 +528,7 @@ impl Anatomy {
                     cut_depth_mm: p.depth,
                     entry_mm: entry_ct.coords.into(),
                     cut_direction: (r * p.dir).into(),
+                    window: None,
                 }
             })
             .collect();

@@ -458,6 +458,7 @@ fn time_reslice(volume: &Volume, n: Vector3<f64>, cut: Vector3<f64>, runs: usize
         cut_depth_mm: 0.0,
         entry_mm: centre.coords.into(),
         cut_direction: cut.into(),
+        window: None,
     };
     let g = SliceGeometry::on_plane(&plane, 0.0, 512, 512, 0.5).expect("bench plane is valid");
     let time = || {
@@ -528,6 +529,7 @@ mod tests {
             cut_depth_mm: 40.0,
             entry_mm: through,
             cut_direction: cut,
+            window: None,
         }
     }
 

@@ -271,6 +271,7 @@ mod tests {
                 cut_depth_mm: 40.0,
                 entry_mm: [0.0; 3],
                 cut_direction: [0.0, 1.0, 0.0],
+                window: None,
             }],
             landmarks: Default::default(),
         }

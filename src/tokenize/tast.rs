@@ -511,6 +511,7 @@ mod tests {
             cut_depth_mm: 40.0,
             entry_mm: [0.0, 0.0, 10.0],
             cut_direction: [1.0, 0.0, 0.0],
+            window: None,
         };
         // u = x, v = n × u = y. Rotating the blade by +3° about u and flipping it keeps the tilt.
         for flip in [false, true] {
