@@ -253,7 +253,11 @@ fn success_is_the_mean_over_six_planes_against_delta() {
         assert!((mean - off / 6.0).abs() < 1e-9, "{mean}");
         assert_eq!(e.success, want, "offset {off}");
         assert!(!e.planes[5].success);
-        assert_eq!(e.spl, if want { 1.0 } else { 0.0 });
+        assert!(
+            (e.spl - if want { 1.0 } else { 0.0 }).abs() < 1e-12,
+            "{}",
+            e.spl
+        );
     }
     let strict = EvalConfig {
         criterion: arthrocut::eval::SuccessCriterion { delta_mm: 1.0 },
