@@ -3,7 +3,8 @@
 //!
 //! The stages point one way — [`ingest`] ← [`align`] ← [`tokenize`] ← [`export`] ← [`report`] ← `cli` —
 //! over the small shared modules [`error`], [`fsio`], [`time`] and [`geom`]. [`synth`] writes synthetic
-//! cases with known ground truth; no pipeline stage imports it.
+//! cases with known ground truth; no pipeline stage imports it. [`eval`] scores executed cuts against
+//! the plan (Chamfer deviation, success, SPL; `docs/evaluation.md`) over [`ingest::case`] and [`geom`].
 
 pub mod align;
 pub mod cli;
