@@ -825,7 +825,7 @@ mod tests {
         cw.reverse();
         assert!(w(&cw).check().is_ok(), "either winding");
         assert!(w(&square[..2]).check().unwrap_err().contains("3 needed"));
-        let bowtie = [[0.0, 0.0], [10.0, 10.0], [10.0, 0.0], [0.0, 10.0]];
+        let bowtie = [[0.0, 0.0], [10.0, 10.0], [10.0, 0.0], [0.0, 12.0]];
         assert!(w(&bowtie).check().unwrap_err().contains("simple"));
         let sliver = [[0.0, 0.0], [10.0, 0.0], [10.0, 0.05]];
         assert!(w(&sliver).check().unwrap_err().contains("area"));
