@@ -125,6 +125,15 @@ fn malformed_plans_and_registrations_are_refused_with_file_and_reason() {
             },
             &["off the plane"],
         ),
+        (
+            "self-crossing resection window",
+            |v| {
+                v["planes"][2]["window"] = serde_json::json!({
+                    "polygon_mm": [[0.0, 0.0], [10.0, 10.0], [10.0, 0.0], [0.0, 12.0]]
+                });
+            },
+            &["posterior_condyle", "not a simple polygon"],
+        ),
     ];
     let reg_cases: &[(&str, Edit, &[&str])] = &[
         (

@@ -814,6 +814,34 @@ mod tests {
     use super::*;
 
     #[test]
+    fn window_is_optional_in_plan_json() {
+        let plane = r#"{"id": "tibial", "bone": "tibia", "normal": [0, 0, 1], "offset_mm": 0,
+            "resection_mm": 9, "cut_depth_mm": 40, "entry_mm": [0, 0, 0],
+            "cut_direction": [1, 0, 0]"#;
+        let old: PlannedPlane = serde_json::from_str(&format!("{plane}}}")).unwrap();
+        assert_eq!(old.window, None);
+        assert!(
+            !serde_json::to_string(&old).unwrap().contains("window"),
+            "unchanged output"
+        );
+        let new: PlannedPlane = serde_json::from_str(&format!(
+            r#"{plane}, "window": {{"polygon_mm": [[0, -8], [40, -8], [40, 8], [0, 8]]}}}}"#
+        ))
+        .unwrap();
+        assert_eq!(new.window.as_ref().unwrap().polygon_mm[2], [40.0, 8.0]);
+        let back: PlannedPlane =
+            serde_json::from_str(&serde_json::to_string(&new).unwrap()).unwrap();
+        assert_eq!(back, new);
+        assert!(
+            serde_json::from_str::<PlannedPlane>(&format!(
+                r#"{plane}, "window": {{"polygon_mm": [], "extra": 1}}}}"#
+            ))
+            .is_err(),
+            "deny_unknown_fields"
+        );
+    }
+
+    #[test]
     fn window_polygons_are_checked() {
         let w = |p: &[[f64; 2]]| ResectionWindow {
             polygon_mm: p.to_vec(),
