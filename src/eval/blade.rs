@@ -122,6 +122,14 @@ pub fn executed_surface(
     let window = PlaneFrame::window_polygon(plane)?;
     let s = sampling.spacing_mm()?;
     let grid = grid_in_polygon(&window, s);
+    if grid.is_empty() {
+        // A window narrower than the grid spacing holds no sample: nothing to cover.
+        return Ok(ExecutedSurface {
+            points: Vec::new(),
+            coverage: 0.0,
+            skipped_poses: 0,
+        });
+    }
     // Dense index of the grid by cell (i, j), with the cell of (u, v) at floor(u / s).
     let cell = |x: f64| (x / s).floor() as i64;
     let (i0, j0) = grid.iter().fold((i64::MAX, i64::MAX), |(a, b), p| {
@@ -131,13 +139,6 @@ pub fn executed_surface(
         (a.max(cell(p[0])), b.max(cell(p[1])))
     });
     let mut heights: Vec<Option<f64>> = vec![None; grid.len()];
-    if grid.is_empty() {
-        return Ok(ExecutedSurface {
-            points: Vec::new(),
-            coverage: 0.0,
-            skipped_poses: 0,
-        });
-    }
     let cols = (i1 - i0 + 1) as usize;
     let mut index = vec![usize::MAX; cols * (j1 - j0 + 1) as usize];
     for (k, p) in grid.iter().enumerate() {
