@@ -368,21 +368,20 @@ fn an_mr_dicom_series_reads_like_the_mr_nifti() {
     // The same grid, perhaps re-indexed (the series is sorted along the slice normal, and
     // a NIfTI may step the other way): nii⁻¹ · mr is a signed permutation with an integer
     // shift, and each voxel is compared with the NIfTI's at the same position.
-    let m = nii.lps_from_index().try_inverse().unwrap() * mr.lps_from_index();
-    let off = (m - m.map(f64::round)).abs().max();
-    assert!(off < 1e-4, "not the NIfTI's grid (off by {off} voxel): {m}");
-    let m = m.map(f64::round);
-    let [ni, nj, nk] = mr.dims();
-    let mut worst = 0f64;
-    for k in 0..nk {
-        for j in 0..nj {
-            for i in 0..ni {
-                let q = m * nalgebra::Vector4::new(i as f64, j as f64, k as f64, 1.0);
-                let b = nii.at(q[0] as usize, q[1] as usize, q[2] as usize);
-                worst = worst.max(f64::from(mr.at(i, j, k) - b).abs());
-            }
-        }
-    }
+    let nii_here = values_on_grid(
+        "MR",
+        mr.lps_from_index(),
+        mr.dims(),
+        nii.lps_from_index(),
+        nii.dims(),
+        &nii.voxels,
+    );
+    let worst = mr
+        .voxels
+        .iter()
+        .zip(&nii_here)
+        .map(|(&a, &b)| f64::from(a - b).abs())
+        .fold(0.0, f64::max);
     assert!(
         worst <= slope / 2.0 + 1e-3,
         "values off by {worst} (step {slope})"

@@ -711,30 +711,14 @@ fn a_pacs_study_folder_skips_its_non_volume_objects_and_refuses_the_tie() {
 /// a signed permutation with an integer shift (the same grid, perhaps flipped or reordered,
 /// as dcm2niix reorders slices), checked within 1e-4 voxel.
 fn reference_at_our_voxels(what: &str, vol: &Volume, reference: &Values) -> Vec<f32> {
-    let m = reference.lps_from_index.unwrap().try_inverse().unwrap() * vol.lps_from_index();
-    let off = (m - m.map(f64::round)).abs().max();
-    assert!(
-        off < 1e-4,
-        "{what}: not the reference's grid (off by {off} voxel): {m}"
-    );
-    let m = m.map(f64::round);
-    let [ni, nj, nk] = vol.dims();
-    let [ri, rj, rk] = reference.dims;
-    let mut out = Vec::with_capacity(ni * nj * nk);
-    for k in 0..nk {
-        for j in 0..nj {
-            for i in 0..ni {
-                let p = m * nalgebra::Vector4::new(i as f64, j as f64, k as f64, 1.0);
-                let (x, y, z) = (p[0] as usize, p[1] as usize, p[2] as usize);
-                assert!(
-                    x < ri && y < rj && z < rk,
-                    "{what}: voxel outside the reference"
-                );
-                out.push(reference.voxels[x + ri * (y + rj * z)]);
-            }
-        }
-    }
-    out
+    values_on_grid(
+        what,
+        vol.lps_from_index(),
+        vol.dims(),
+        &reference.lps_from_index.unwrap(),
+        reference.dims,
+        &reference.voxels,
+    )
 }
 
 /// The Philips sidecar's slopes: `(RescaleSlope, MR private ScaleSlope)`.
@@ -804,6 +788,40 @@ fn a_philips_enhanced_b0_map_splits_into_magnitude_and_field_map() {
     );
 }
 
+/// Stack `stack` of the series `file` belongs to, read from `dir`.
+fn read_stack(dir: &Path, file: &Path, stack: usize) -> Volume {
+    read_dicom_series(
+        dir,
+        &DicomSeriesReader {
+            series_uid: Some(series_uid_of(file)),
+            stack: Some(stack),
+            ..Default::default()
+        },
+    )
+    .unwrap()
+}
+
+/// A 4-D dcm2niix reference's first volume (`real_dicom_values.py nifti4d`): its voxel sum and
+/// its LPS affine in the crate's layout.
+fn first_reference_volume(reference: &Path) -> (f64, nalgebra::Matrix4<f64>) {
+    let (ok, text) = run_python(
+        "real_dicom_values.py",
+        &["nifti4d".as_ref(), reference.as_os_str()],
+    );
+    assert!(ok, "{text}");
+    let want: Value = serde_json::from_str(text.trim()).unwrap();
+    let lps: Vec<Vec<f64>> = want["lps_from_index"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(f64s)
+        .collect();
+    (
+        want["first_volume_sum"].as_f64().unwrap(),
+        nalgebra::Matrix4::from_fn(|i, j| lps[i][j]),
+    )
+}
+
 /// Finding 4: two MOSAIC time points of one series (dcm_qa axasc35) unpack to two 64×64×35
 /// stacks that tie (refused, both listed); the first named equals the reference's first
 /// volume.
@@ -836,37 +854,11 @@ fn a_mosaic_time_series_unpacks_and_its_time_points_tie() {
         v.sort();
         v
     };
-    let uid = series_uid_of(&files[0]);
-    let first = read_dicom_series(
-        &dir,
-        &DicomSeriesReader {
-            series_uid: Some(uid),
-            stack: Some(1),
-            ..Default::default()
-        },
-    )
-    .unwrap();
+    let first = read_stack(&dir, &files[0], 1);
     assert_eq!(first.dims(), [64, 64, 35]);
-    let (ok, text) = run_python(
-        "real_dicom_values.py",
-        &[
-            "nifti4d".as_ref(),
-            root.join("Ref/ax_asc_35sl_6.nii").as_os_str(),
-        ],
-    );
-    assert!(ok, "{text}");
-    let want: Value = serde_json::from_str(text.trim()).unwrap();
-    let sum: f64 = first.voxels.iter().map(|&v| f64::from(v)).sum();
-    assert_eq!(sum, want["first_volume_sum"].as_f64().unwrap());
-    let lps: Vec<Vec<f64>> = want["lps_from_index"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(f64s)
-        .collect();
-    let d = (first.lps_from_index() - nalgebra::Matrix4::from_fn(|i, j| lps[i][j]))
-        .abs()
-        .max();
+    let (sum, lps) = first_reference_volume(&root.join("Ref/ax_asc_35sl_6.nii"));
+    assert_eq!(first.voxels.iter().map(|&v| f64::from(v)).sum::<f64>(), sum);
+    let d = (first.lps_from_index() - lps).abs().max();
     assert!(d < 1e-4, "affine off by {d} mm");
 }
 
@@ -1016,47 +1008,24 @@ fn non_volume_folders_and_4d_series_are_refused_for_the_right_reason() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("4 stacks tie") && e.contains("4-D"), "{e}");
-    let uid = series_uid_of(&data(
-        "dicom/dcm_qa_enh_siemens_xa10/In/Siemens/XA10/6_1.dcm",
-    ));
-    let first = read_dicom_series(
+    let first = read_stack(
         &xa10,
-        &DicomSeriesReader {
-            series_uid: Some(uid),
-            stack: Some(1),
-            ..Default::default()
-        },
-    )
-    .unwrap();
-    assert_eq!(first.dims(), [64, 64, 6]);
-    let (ok, text) = run_python(
-        "real_dicom_values.py",
-        &[
-            "nifti4d".as_ref(),
-            data("dicom/dcm_qa_enh_siemens_xa10/Ref/Siemens_REST1_w_SMS_PF7-8_6.nii").as_os_str(),
-        ],
+        &data("dicom/dcm_qa_enh_siemens_xa10/In/Siemens/XA10/6_1.dcm"),
+        1,
     );
-    assert!(ok, "{text}");
-    let want: Value = serde_json::from_str(text.trim()).unwrap();
-    let lps: Vec<Vec<f64>> = want["lps_from_index"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(f64s)
-        .collect();
-    let m = nalgebra::Matrix4::from_fn(|i, j| lps[i][j])
-        .try_inverse()
-        .unwrap()
-        * first.lps_from_index();
+    assert_eq!(first.dims(), [64, 64, 6]);
+    let (sum, lps) = first_reference_volume(&data(
+        "dicom/dcm_qa_enh_siemens_xa10/Ref/Siemens_REST1_w_SMS_PF7-8_6.nii",
+    ));
+    let m = lps.try_inverse().unwrap() * first.lps_from_index();
     let off = (m - m.map(f64::round)).abs().max();
     assert!(
         off < 1e-3,
         "XA10 stack 1 is not on the reference's grid: {m}"
     );
-    let sum: f64 = first.voxels.iter().map(|&v| f64::from(v)).sum();
     assert_eq!(
+        first.voxels.iter().map(|&v| f64::from(v)).sum::<f64>(),
         sum,
-        want["first_volume_sum"].as_f64().unwrap(),
         "XA10 time point 1"
     );
 

@@ -217,6 +217,18 @@ mod tests {
 
     /// The blade lying in `plane` (x along the cut, z along the normal) with its teeth at
     /// frame coordinates `(u, v, h)`.
+    /// The executed surface with the default blade, sampling and tilt limit.
+    fn default_surface(p: &PlannedPlane, poses: &[Pose]) -> ExecutedSurface {
+        executed_surface(
+            p,
+            poses,
+            &BladeGeometry::default(),
+            &Sampling::default(),
+            75.0,
+        )
+        .unwrap()
+    }
+
     fn on_plane(frame: &PlaneFrame, u: f64, v: f64, h: f64) -> Pose {
         let r = nalgebra::Rotation3::from_matrix_unchecked(nalgebra::Matrix3::from_columns(&[
             frame.u,
@@ -237,14 +249,7 @@ mod tests {
         let poses: Vec<Pose> = (-5..=40)
             .map(|u| on_plane(&f, u as f64, 0.0, 0.7))
             .collect();
-        let e = executed_surface(
-            &p,
-            &poses,
-            &BladeGeometry::default(),
-            &Sampling::default(),
-            75.0,
-        )
-        .unwrap();
+        let e = default_surface(&p, &poses);
         assert_eq!(e.coverage, 1.0);
         assert_eq!(e.points.len(), 3200);
         assert!(e.points.iter().all(|q| (f.coords(q)[2] - 0.7).abs() < 1e-9));
@@ -267,26 +272,12 @@ mod tests {
         let f = PlaneFrame::of_plane(&p).unwrap();
         // A 25 mm wide blade travelling to u = 20 covers u ∈ [0, 20] of the 40 × 20 window.
         let mut poses: Vec<Pose> = (0..=20).map(|u| on_plane(&f, u as f64, 0.0, 0.0)).collect();
-        let e = executed_surface(
-            &p,
-            &poses,
-            &BladeGeometry::default(),
-            &Sampling::default(),
-            75.0,
-        )
-        .unwrap();
+        let e = default_surface(&p, &poses);
         assert_eq!(e.coverage, 0.5);
         // A second, deeper pass over the same ground lowers it; a higher one does not.
         poses.push(on_plane(&f, 20.0, 0.0, -0.4));
         poses.push(on_plane(&f, 20.0, 0.0, 0.9));
-        let e = executed_surface(
-            &p,
-            &poses,
-            &BladeGeometry::default(),
-            &Sampling::default(),
-            75.0,
-        )
-        .unwrap();
+        let e = default_surface(&p, &poses);
         assert!(e.points.iter().all(|q| (f.coords(q)[2] + 0.4).abs() < 1e-9));
         // A blade on edge to the plane cuts nothing of it.
         let edge = on_plane(&f, 20.0, 0.0, 0.0)

@@ -126,28 +126,21 @@ impl Table {
             PLANE_IDS.join(" | "),
             "---|".repeat(6)
         );
-        out.push_str("Success rate (SR, k/n)\n\n");
-        out.push_str(&header);
-        for r in &self.rows {
-            let cells: Vec<String> = r
-                .planes
-                .iter()
-                .chain([&r.episode])
-                .map(|c| format!("{}/{}", c.successes, c.episodes))
-                .collect();
-            out.push_str(&format!("| {} | {} |\n", r.method, cells.join(" | ")));
-        }
-        out.push_str("\nSuccess weighted by path length (SPL, mean ± SD)\n\n");
-        out.push_str(&header);
-        for r in &self.rows {
-            let cells: Vec<String> = r
-                .planes
-                .iter()
-                .chain([&r.episode])
-                .map(|c| format!("{:.3} ± {:.3}", c.spl_mean, c.spl_sd))
-                .collect();
-            out.push_str(&format!("| {} | {} |\n", r.method, cells.join(" | ")));
-        }
+        let mut section = |title: &str, cell: &dyn Fn(&PlaneCell) -> String| {
+            out.push_str(title);
+            out.push_str(&header);
+            for r in &self.rows {
+                let cells: Vec<String> = r.planes.iter().chain([&r.episode]).map(cell).collect();
+                out.push_str(&format!("| {} | {} |\n", r.method, cells.join(" | ")));
+            }
+        };
+        section("Success rate (SR, k/n)\n\n", &|c| {
+            format!("{}/{}", c.successes, c.episodes)
+        });
+        section(
+            "\nSuccess weighted by path length (SPL, mean ± SD)\n\n",
+            &|c| format!("{:.3} ± {:.3}", c.spl_mean, c.spl_sd),
+        );
         out
     }
 

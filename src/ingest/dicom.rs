@@ -1900,6 +1900,16 @@ mod tests {
         )
     }
 
+    /// A numeric attribute of one file.
+    fn number(path: &Path, tag: Tag) -> f64 {
+        open_file(path)
+            .unwrap()
+            .element(tag)
+            .unwrap()
+            .to_float64()
+            .unwrap()
+    }
+
     fn ipp(path: &Path) -> [f64; 3] {
         planes(path)[0].position_mm
     }
@@ -2188,12 +2198,7 @@ mod tests {
     fn rescale_is_applied() {
         let (tmp, files) = series_copy();
         let want = read_dicom_series(tmp.path(), &DicomSeriesReader::default()).unwrap();
-        let intercept = open_file(&files[0])
-            .unwrap()
-            .element(tags::RESCALE_INTERCEPT)
-            .unwrap()
-            .to_float64()
-            .unwrap();
+        let intercept = number(&files[0], tags::RESCALE_INTERCEPT);
         for f in &files {
             edit(f, |o| {
                 o.put(DataElement::new(
@@ -2434,18 +2439,8 @@ mod tests {
     fn an_enhanced_object_with_two_stacks_splits_and_each_reads() {
         let (tmp, files) = series_copy();
         let want = read_dicom_series(tmp.path(), &DicomSeriesReader::default()).unwrap();
-        let intercept = open_file(&files[0])
-            .unwrap()
-            .element(tags::RESCALE_INTERCEPT)
-            .unwrap()
-            .to_float64()
-            .unwrap();
-        let slope = open_file(&files[0])
-            .unwrap()
-            .element(tags::RESCALE_SLOPE)
-            .unwrap()
-            .to_float64()
-            .unwrap();
+        let intercept = number(&files[0], tags::RESCALE_INTERCEPT);
+        let slope = number(&files[0], tags::RESCALE_SLOPE);
         let sorted = by_position(&files);
         let dir = enhanced(
             &sorted,

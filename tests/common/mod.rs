@@ -316,3 +316,42 @@ pub fn run_python(script: &str, args: &[&std::ffi::OsStr]) -> (bool, String) {
     );
     (out.status.success(), text)
 }
+
+/// The values of a reference grid (`reference_lps`, `reference_dims`, voxels i fastest) at the
+/// voxels of another grid (`lps`, `dims`), by world position: `reference⁻¹ · ours` must be a
+/// signed permutation with an integer shift (the same grid, perhaps flipped or reordered, as
+/// dcm2niix and the slice sort reorder slices), checked within 1e-4 voxel.
+#[allow(dead_code)]
+pub fn values_on_grid(
+    what: &str,
+    lps: &nalgebra::Matrix4<f64>,
+    dims: [usize; 3],
+    reference_lps: &nalgebra::Matrix4<f64>,
+    reference_dims: [usize; 3],
+    reference: &[f32],
+) -> Vec<f32> {
+    let m = reference_lps.try_inverse().unwrap() * lps;
+    let off = (m - m.map(f64::round)).abs().max();
+    assert!(
+        off < 1e-4,
+        "{what}: not the reference's grid (off by {off} voxel): {m}"
+    );
+    let m = m.map(f64::round);
+    let [ni, nj, nk] = dims;
+    let [ri, rj, rk] = reference_dims;
+    let mut out = Vec::with_capacity(ni * nj * nk);
+    for k in 0..nk {
+        for j in 0..nj {
+            for i in 0..ni {
+                let p = m * nalgebra::Vector4::new(i as f64, j as f64, k as f64, 1.0);
+                let (x, y, z) = (p[0] as usize, p[1] as usize, p[2] as usize);
+                assert!(
+                    x < ri && y < rj && z < rk,
+                    "{what}: voxel outside the reference"
+                );
+                out.push(reference[x + ri * (y + rj * z)]);
+            }
+        }
+    }
+    out
+}
